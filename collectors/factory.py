@@ -1,0 +1,44 @@
+"""The TorchRL multiprocess collector whose workers write straight into the shared buffer."""
+
+from __future__ import annotations
+
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.data import ReplayBuffer
+
+from collectors.envs import env_factory
+
+
+def make_collector(
+    env_id: str,
+    policy: TensorDictModuleBase,
+    replay_buffer: ReplayBuffer,
+    *,
+    workers: int,
+    envs_per_worker: int,
+    frames_per_batch: int,
+    sync: bool,
+    init_random_frames: int,
+    seed: int,
+):
+    """``workers`` spawned processes, each stepping ``envs_per_worker`` batched envs.
+
+    Iterating the collector yields once per inserted batch (every worker's, when ``sync``) and
+    each worker waits for the next iteration before it collects again: the learner's loop is the
+    only thing that lets collection advance. ``policy`` must be a copy of the trained actor; its
+    weights move only through ``update_policy_weights_``.
+    """
+    collector = Collector(
+        env_factory(env_id, envs_per_worker),
+        policy,
+        num_collectors=workers,
+        sync=sync,
+        backend="process",
+        frames_per_batch=frames_per_batch * (workers if sync else 1),
+        total_frames=-1,
+        init_random_frames=init_random_frames,
+        replay_buffer=replay_buffer,
+        device="cpu",
+    )
+    collector.set_seed(seed)
+    return collector

@@ -1,0 +1,13 @@
+# DDPG (Lillicrap et al. 2015) as a configured TD3: one critic, no smoothing, actor every update.
+name: ddpg
+lr: 3.0e-4
+gamma: 0.99
+tau: 0.005
+batch_size: 256
+width: 256
+depth: 2
+num_qvalue_nets: 1
+policy_delay: 1
+policy_noise: 0.0
+exploration_noise: 0.1
+ou_noise: false        # true: Ornstein-Uhlenbeck noise, as in the paper

@@ -1,0 +1,21 @@
+"""The shared replay buffer: a memory-mapped TensorDict storage under the run folder.
+
+Workers extend it themselves (each one opens the same files); the learner samples it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+
+def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> ReplayBuffer:
+    """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``."""
+    scratch_dir.mkdir(parents=True, exist_ok=True)
+    return ReplayBuffer(
+        storage=LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        shared=True,
+    )

@@ -1,0 +1,80 @@
+"""One builder for every launcher: the loss, its learner and the workers' exploration policy."""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives import LossModule
+
+from collectors.envs import EnvInfo
+from collectors.exploration import exploration_policy
+from losses import (
+    DDPGLoss,
+    SACLoss,
+    TD3Loss,
+    make_deterministic_actor,
+    make_qvalue,
+    make_tanh_normal_actor,
+    make_value,
+)
+from pipeline.config import TrainConfig, load_loss_class
+from pipeline.learner import Learner, build_loss
+
+
+def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
+    """Networks sized from the env; ``cfg.loss`` swaps in a custom LossModule class."""
+    a = cfg.algo
+    stochastic = a.name in ("sac", "sac_v1")
+    net = {"width": a.width, "depth": a.depth}
+    act_dim = info.action_spec.shape[-1]
+    if stochastic:
+        actor = make_tanh_normal_actor(info.obs_dim, info.action_spec, **net)
+    else:
+        actor = make_deterministic_actor(info.obs_dim, info.action_spec, **net)
+    qvalue = make_qvalue(info.obs_dim, act_dim, **net)
+    value = make_value(info.obs_dim, **net) if a.name == "sac_v1" else None
+    kwargs = {"gamma": a.gamma, "action_spec": info.action_spec}
+    if stochastic:
+        kwargs.update(
+            num_qvalue_nets=a.num_qvalue_nets,
+            alpha_init=a.alpha_init,
+            fixed_alpha=a.fixed_alpha,
+            target_entropy="auto" if a.target_entropy is None else a.target_entropy,
+        )
+    elif a.name == "td3":
+        kwargs.update(
+            num_qvalue_nets=a.num_qvalue_nets,
+            policy_delay=a.policy_delay,
+            policy_noise=a.policy_noise,
+            noise_clip=a.noise_clip,
+        )
+    if cfg.loss:
+        cls = load_loss_class(cfg.loss)
+        kwargs.update(cfg.loss_kwargs)
+    else:
+        cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
+    return build_loss(cls, actor, qvalue, value, **kwargs)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def make_learner(cfg: TrainConfig, loss: LossModule) -> Learner:
+    return Learner(
+        loss, lr=cfg.algo.lr, tau=cfg.algo.tau, device=resolve_device(cfg.device), compile=cfg.compile
+    )
+
+
+def make_worker_policy(cfg: TrainConfig, info: EnvInfo, learner: Learner) -> TensorDictModuleBase:
+    """The exploration policy the workers run: a CPU copy of the actor, never the live one."""
+    stochastic = cfg.algo.name in ("sac", "sac_v1")
+    actor = copy.deepcopy(learner.loss.actor_network)
+    template = exploration_policy(
+        actor, info.action_spec, stochastic, cfg.algo.exploration_noise, cfg.algo.ou_noise
+    )
+    return learner.worker_policy(template)

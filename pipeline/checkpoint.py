@@ -1,0 +1,80 @@
+"""Crash-consistent checkpoints: written into a temporary folder, marked complete, then renamed.
+
+A kill at any moment leaves the previous complete checkpoint intact (TorchRL's ``rb.dumps``
+writes in place, so it only ever writes into the temporary folder). The last ``keep`` are kept.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.data import ReplayBuffer
+
+MARKER = "COMPLETE"
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+class Checkpointer:
+    """Saves ``state.pt`` (learner, counters, RNG) and the replay buffer under ``root/step-N``."""
+
+    def __init__(self, root: Path, keep: int = 2):
+        self.root = root
+        self.keep = keep
+
+    def save(self, frames: int, state: dict, replay_buffer: ReplayBuffer) -> Path:
+        self.root.mkdir(parents=True, exist_ok=True)
+        final = self.root / f"step-{frames:012d}"
+        tmp = self.root / f".tmp-{final.name}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        torch.save({**state, "rng": rng_state()}, tmp / "state.pt")
+        replay_buffer.dumps(tmp / "buffer")
+        (tmp / MARKER).write_text(str(frames))
+        _fsync_dir(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _fsync_dir(self.root)
+        self._prune()
+        return final
+
+    def complete(self) -> list[Path]:
+        if not self.root.exists():
+            return []
+        return sorted(p for p in self.root.glob("step-*") if (p / MARKER).exists())
+
+    def latest(self) -> Path | None:
+        done = self.complete()
+        return done[-1] if done else None
+
+    def _prune(self) -> None:
+        for old in self.complete()[: -self.keep]:
+            shutil.rmtree(old, ignore_errors=True)
+        for stale in self.root.glob(".tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+def load_state(path: Path) -> dict:
+    return torch.load(path / "state.pt", weights_only=False)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

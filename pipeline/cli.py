@@ -1,0 +1,82 @@
+"""``offpolicy train [key=value ...]`` and ``offpolicy eval RUN_DIR``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from pipeline.config import ConfigError, compose, field_docs
+
+USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
+       offpolicy eval RUN_DIR [--episodes N]   evaluate a run's latest checkpoint deterministically"""
+
+
+def _train_help() -> str:
+    rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
+    return "usage: offpolicy train [key=value ...]\n\nGroups: algo=sac|td3|ddpg|sac_v1\n\nFields:\n" + "\n".join(rows)
+
+
+def _fail(message: str) -> int:
+    print(f"offpolicy: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command == "train":
+        if any(a in ("-h", "--help") for a in rest):
+            print(_train_help())
+            return 0
+        return _train(rest)
+    if command == "eval":
+        return _eval(rest)
+    return _fail(f"unknown command {command!r}\n{USAGE}")
+
+
+def _train(overrides: list[str]) -> int:
+    from collectors.envs import EnvError, inspect_env
+    from pipeline.train import train
+
+    resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), "")
+    try:
+        if resume:
+            saved = Path(resume) / "config.yaml"
+            if not saved.exists():
+                return _fail(f"resume: {resume!r} has no config.yaml")
+            cfg = compose(overrides, base=saved)
+        else:
+            cfg = compose(overrides)
+        inspect_env(cfg.env)
+    except (ConfigError, EnvError) as err:
+        return _fail(str(err))
+    summary = train(cfg)
+    print(json.dumps({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
+    print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
+    return summary["exit_code"]
+
+
+def _eval(args: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="offpolicy eval")
+    parser.add_argument("run_dir")
+    parser.add_argument("--episodes", type=int, default=None)
+    ns = parser.parse_args(args)
+    from pipeline.evaluate_run import evaluate_run
+
+    try:
+        mean, std, n = evaluate_run(Path(ns.run_dir), ns.episodes)
+    except (ConfigError, FileNotFoundError) as err:
+        return _fail(str(err))
+    print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

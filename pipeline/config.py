@@ -1,0 +1,217 @@
+"""The run's configuration: a typed schema, Hydra YAML defaults from configs/, one-line errors.
+
+Every field carries its documentation as the comment-free ``doc`` metadata, which
+``offpolicy train --help`` prints. Values come from ``configs/config.yaml`` and its groups,
+then from ``key=value`` overrides on the command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+ALGOS = ("sac", "td3", "ddpg", "sac_v1")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value, reported as one line naming the field."""
+
+
+def doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING):
+    if factory is not dataclasses.MISSING:
+        return field(default_factory=factory, metadata={"doc": text})
+    return field(default=default, metadata={"doc": text})
+
+
+@dataclass
+class AlgoConfig:
+    name: str = doc("loss family: sac, td3, ddpg or sac_v1", "sac")
+    lr: float = doc("Adam learning rate, shared by actor, critics and alpha", 3e-4)
+    gamma: float = doc("discount factor γ", 0.99)
+    tau: float = doc("soft target update coefficient τ", 0.005)
+    batch_size: int = doc("transitions per update B", 256)
+    width: int = doc("hidden units per layer", 256)
+    depth: int = doc("hidden layers", 2)
+    num_qvalue_nets: int = doc("critics in the ensemble (twin Q = 2; DDPG uses 1)", 2)
+    alpha_init: float = doc("initial temperature α (SAC)", 1.0)
+    fixed_alpha: bool = doc("keep α fixed instead of learning it (SAC)", False)
+    target_entropy: Optional[float] = doc("SAC target entropy H₀; null means −dim(A)", None)
+    policy_delay: int = doc("critic updates per actor update (TD3)", 2)
+    policy_noise: float = doc("target policy smoothing noise σ, in half-ranges (TD3)", 0.2)
+    noise_clip: float = doc("clip of the smoothing noise (TD3)", 0.5)
+    exploration_noise: float = doc("Gaussian exploration σ, in half-ranges (TD3/DDPG)", 0.1)
+    ou_noise: bool = doc("Ornstein-Uhlenbeck exploration noise instead of Gaussian (DDPG)", False)
+
+
+@dataclass
+class CollectorConfig:
+    workers: int = doc("collector worker processes", 2)
+    envs_per_worker: int = doc("environments batched inside each worker (gymnasium vector env)", 1)
+    sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
+    frames_per_batch: int = doc("frames each worker collects between two learner turns", 200)
+    backend: str = doc("process (TorchRL multiprocess collectors)", "process")
+
+
+@dataclass
+class ReplayConfig:
+    capacity: int = doc("replay buffer capacity |D| in transitions", 1_000_000)
+
+
+@dataclass
+class LoggerConfig:
+    log_every: int = doc("frames between two tensorboard writes of training scalars", 1000)
+    progress: bool = doc("show the progress bar", True)
+
+
+@dataclass
+class TrainConfig:
+    algo: AlgoConfig = doc("algorithm hyperparameters (group configs/algo)", factory=AlgoConfig)
+    collector: CollectorConfig = doc("data collection (group configs/collector)", factory=CollectorConfig)
+    replay: ReplayConfig = doc("replay buffer (group configs/replay)", factory=ReplayConfig)
+    logger: LoggerConfig = doc("logging (group configs/logger)", factory=LoggerConfig)
+    env: str = doc("gymnasium environment id with a Box action space", "Pendulum-v1")
+    seed: int = doc("random seed of the learner, workers and evaluation", 0)
+    total_frames: int = doc("environment frames to collect", 12_000)
+    init_random_frames: int = doc("uniform random frames before learning starts", 1_000)
+    utd_ratio: float = doc("updates per collected frame, held by the rate limiter", 1.0)
+    publish_every: int = doc("updates between two weight publications to the workers", 100)
+    eval_every: int = doc("frames between two deterministic evaluations", 3_000)
+    eval_episodes: int = doc("episodes per evaluation", 5)
+    checkpoint_every: int = doc("frames between two checkpoints (one is always written at the end)", 10_000)
+    run_dir: str = doc("output folder; empty means runs/<algo>-<env>-<time>", "")
+    resume: str = doc("a run folder to continue from its latest checkpoint", "")
+    loss: str = doc("custom loss class 'package.module:Class' (a torchrl LossModule)", "")
+    loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
+    device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
+    compile: bool = doc("torch.compile the loss forward", False)
+
+
+_GROUPS = {"algo": AlgoConfig, "collector": CollectorConfig, "replay": ReplayConfig, "logger": LoggerConfig}
+
+
+def field_docs(cls: type = TrainConfig, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted name, default, doc) of every leaf field, for ``--help``."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        if cls is TrainConfig and f.name in _GROUPS:
+            rows += field_docs(_GROUPS[f.name], f"{f.name}.")
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            rows.append((prefix + f.name, default, f.metadata["doc"]))
+    return rows
+
+
+def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
+    """Defaults from configs/ (or a run's saved config.yaml), then overrides; validated."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.errors import HydraException
+
+    schema = OmegaConf.structured(TrainConfig)
+    try:
+        if base is None:
+            with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+                cfg = hydra_compose("config", overrides=overrides)
+            cfg = OmegaConf.merge(schema, cfg)
+        else:
+            cfg = OmegaConf.merge(schema, OmegaConf.load(base))
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(_plain(overrides)))
+        config: TrainConfig = OmegaConf.to_object(cfg)
+    except HydraException as err:
+        raise ConfigError(_hydra_message(err)) from None
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or ""
+        raise ConfigError(f"{key}: {str(err).splitlines()[0]}" if key else str(err).splitlines()[0]) from None
+    validate(config)
+    return config
+
+
+def _plain(overrides: list[str]) -> list[str]:
+    """On resume the groups are already resolved: ``algo=td3`` makes no sense there."""
+    for o in overrides:
+        if o.split("=", 1)[0] in ("algo", "collector", "replay", "logger"):
+            raise ConfigError(f"{o.split('=', 1)[0]}: a resumed run keeps its configuration group")
+    return overrides
+
+
+def _hydra_message(err: Exception) -> str:
+    text = str(err).splitlines()[0]
+    if "Could not find 'algo/" in text or "In 'config': Could not find" in text:
+        return f"algo: unknown value; accepted: {', '.join(ALGOS)}"
+    if "Could not override" in text or "Key '" in text:
+        return f"unknown config key: {text}"
+    return text
+
+
+def validate(c: TrainConfig) -> None:
+    """Checks no type system does: ranges, choices, consistency. Raises ConfigError."""
+    a = c.algo
+    if a.name not in ALGOS:
+        raise ConfigError(f"algo.name: {a.name!r} is not one of {', '.join(ALGOS)}")
+    positive = {
+        "total_frames": c.total_frames,
+        "algo.batch_size": a.batch_size,
+        "algo.width": a.width,
+        "algo.depth": a.depth,
+        "algo.num_qvalue_nets": a.num_qvalue_nets,
+        "algo.policy_delay": a.policy_delay,
+        "collector.workers": c.collector.workers,
+        "collector.envs_per_worker": c.collector.envs_per_worker,
+        "collector.frames_per_batch": c.collector.frames_per_batch,
+        "replay.capacity": c.replay.capacity,
+        "publish_every": c.publish_every,
+        "eval_every": c.eval_every,
+        "eval_episodes": c.eval_episodes,
+        "checkpoint_every": c.checkpoint_every,
+        "logger.log_every": c.logger.log_every,
+        "algo.lr": a.lr,
+        "algo.alpha_init": a.alpha_init,
+        "utd_ratio": c.utd_ratio,
+    }
+    for name, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"{name}: must be > 0, got {value}")
+    if not 0 <= a.gamma <= 1:
+        raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
+    if not 0 < a.tau <= 1:
+        raise ConfigError(f"algo.tau: must be in (0, 1], got {a.tau}")
+    if c.init_random_frames < 0:
+        raise ConfigError(f"init_random_frames: must be >= 0, got {c.init_random_frames}")
+    if a.batch_size > c.replay.capacity:
+        raise ConfigError(
+            f"algo.batch_size: {a.batch_size} is larger than the replay buffer (replay.capacity={c.replay.capacity})"
+        )
+    if c.collector.backend != "process":
+        raise ConfigError(f"collector.backend: {c.collector.backend!r} is not supported; accepted: process")
+    if c.collector.frames_per_batch % c.collector.envs_per_worker:
+        raise ConfigError(
+            f"collector.frames_per_batch: {c.collector.frames_per_batch} is not a multiple of "
+            f"collector.envs_per_worker={c.collector.envs_per_worker}"
+        )
+    if c.device not in ("auto", "cpu", "cuda") and not c.device.startswith("cuda:"):
+        raise ConfigError(f"device: {c.device!r}; accepted: auto, cpu, cuda, cuda:N")
+    if c.loss:
+        load_loss_class(c.loss)
+
+
+def load_loss_class(spec: str) -> type:
+    """Import 'package.module:Class' and check that it is a TorchRL LossModule."""
+    from torchrl.objectives import LossModule
+
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ConfigError(f"loss: {spec!r} is not of the form 'package.module:Class'")
+    try:
+        cls = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"loss: cannot import {spec!r} ({type(err).__name__}: {err})") from None
+    if not (isinstance(cls, type) and issubclass(cls, LossModule)):
+        raise ConfigError(f"loss: {spec!r} is not a torchrl.objectives.LossModule subclass")
+    return cls

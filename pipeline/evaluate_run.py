@@ -1,0 +1,33 @@
+"""``offpolicy eval RUN_DIR``: the latest checkpoint's actor, deterministic, on a fresh env."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+from collectors.envs import inspect_env, make_env
+from pipeline.builder import make_learner, make_loss
+from pipeline.checkpoint import Checkpointer, load_state
+from pipeline.config import compose
+from pipeline.evaluation import evaluate
+
+
+def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, float, int]:
+    saved = run_dir / "config.yaml"
+    if not saved.exists():
+        raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
+    cfg = compose([], base=saved)
+    path = Checkpointer(run_dir / "checkpoints").latest()
+    if path is None:
+        raise FileNotFoundError(f"eval: no complete checkpoint under {run_dir / 'checkpoints'}")
+    info = inspect_env(cfg.env)
+    learner = make_learner(cfg, make_loss(cfg, info))
+    learner.load_state_dict(load_state(path)["learner"])
+    actor = copy.deepcopy(learner.loss.actor_network).cpu()
+    learner.load_actor(actor)
+    env = make_env(cfg.env)
+    env.set_seed(cfg.seed + 20_000)
+    n = episodes or cfg.eval_episodes
+    mean, std = evaluate(actor, env, n, info.max_episode_steps or 1000)
+    env.close()
+    return mean, std, n

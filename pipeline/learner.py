@@ -1,0 +1,150 @@
+"""The learner: optimizes any loss of the plug-in contract and publishes versioned weights.
+
+Call order: ``update(batch)`` once per gradient step; ``publish()`` every N updates hands the
+actor's weights, tagged with the next version, to whoever ships them to the workers.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import logging
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives import LossModule, SoftUpdate, ValueEstimators
+
+from collectors.exploration import VERSION_KEY, PolicyVersion
+
+log = logging.getLogger(__name__)
+
+
+def build_loss(cls: type[LossModule], actor, qvalue, value=None, **kwargs) -> LossModule:
+    """Construct a loss class from the actor and critic(s), TorchRL's or ours.
+
+    Our losses take ``gamma`` (and ``action_spec``) in the constructor; TorchRL's take the
+    discount through ``make_value_estimator``. Arguments the class does not accept are dropped.
+    """
+    gamma = kwargs.pop("gamma")
+    params = inspect.signature(cls.__init__).parameters
+    accepted = {k: v for k, v in kwargs.items() if k in params}
+    args = (actor, qvalue) if value is None else (actor, qvalue, value)
+    if "gamma" in params and params["gamma"].default is not None:
+        loss = cls(*args, gamma=gamma, **accepted)
+    else:
+        loss = cls(*args, **accepted)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    return loss
+
+
+class Learner:
+    """Adam over every loss parameter and a SoftUpdate of the targets.
+
+    The ``loss_*`` terms are summed and back-propagated once: each term's gradient reaches only
+    its own parameters (checked on the first batch), so this equals stepping each term alone.
+    Parameters that got no gradient this step (TD3's actor between delayed updates) are skipped
+    by Adam. Targets move when the actor moved: every step for SAC, every ``policy_delay`` for TD3.
+    """
+
+    def __init__(
+        self,
+        loss: LossModule,
+        *,
+        lr: float,
+        tau: float,
+        device: torch.device,
+        compile: bool = False,
+    ):
+        self.loss = loss.to(device)
+        self.device = device
+        self.target_updater = SoftUpdate(loss, tau=tau)
+        params = [p for p in loss.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=lr, fused=True)
+        self.forward = torch.compile(loss) if compile else loss
+        self.updates = 0
+        self.version = 0
+        self._actor_term_seen = False
+        self._checked_isolation = False
+
+    def update(self, batch: TensorDictBase) -> TensorDict:
+        """One gradient step on ``batch``; returns the detached scalar terms and diagnostics."""
+        batch = batch.to(self.device, non_blocking=True)
+        if not self._checked_isolation:
+            self._check_isolation(batch)
+        out = self.forward(batch)
+        terms = {k: v for k, v in out.items() if k.startswith("loss_")}
+        self.optimizer.zero_grad(set_to_none=True)
+        sum(terms.values()).backward()
+        self.optimizer.step()
+        self._actor_term_seen |= "loss_actor" in terms
+        if "loss_actor" in terms or not self._actor_term_seen:
+            self.target_updater.step()
+        self.updates += 1
+        return out.detach().select(*[k for k, v in out.items() if v.numel() == 1])
+
+    def _check_isolation(self, batch: TensorDictBase) -> None:
+        """Warn when two loss terms send gradients into the same parameter (summing would mix them)."""
+        self._checked_isolation = True
+        out = self.loss(batch.clone())
+        params = [p for p in self.loss.parameters() if p.requires_grad]
+        owner: dict[int, str] = {}
+        for term, value in out.items():
+            if not term.startswith("loss_") or not value.requires_grad:
+                continue
+            grads = torch.autograd.grad(value, params, allow_unused=True, retain_graph=True)
+            for p, g in zip(params, grads):
+                if g is None or not bool(g.abs().sum() > 0):
+                    continue
+                if id(p) in owner and owner[id(p)] != term:
+                    log.warning(
+                        "loss terms %s and %s both send gradients into one parameter; the learner "
+                        "sums the terms, so that parameter follows their sum",
+                        owner[id(p)],
+                        term,
+                    )
+                    return
+                owner[id(p)] = term
+
+    def worker_policy(self, policy_template: TensorDictModuleBase) -> TensorDictModuleBase:
+        """A CPU copy of the exploration policy, loaded with the current actor weights."""
+        policy = copy.deepcopy(policy_template).cpu()
+        self.load_actor(policy.module[0])
+        return policy
+
+    def publish(self, policy: TensorDictModuleBase) -> TensorDict:
+        """Copy the actor's weights into ``policy`` (the learner's CPU copy), bump the version.
+
+        Returns the weights to push to the workers; they never see the live parameters.
+        """
+        self.version += 1
+        self.load_actor(policy.module[0])
+        for module in policy.modules():
+            if isinstance(module, PolicyVersion):
+                module.version.fill_(self.version)
+        return TensorDict.from_module(policy).data
+
+    def load_actor(self, actor: TensorDictModuleBase) -> None:
+        """Copy the trained actor's weights into ``actor`` (a CPU copy of the same network)."""
+        TensorDict.from_module(actor).data.update_(self.loss.actor_network_params.data.cpu())
+
+    def state_dict(self) -> dict:
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "updates": self.updates,
+            "version": self.version,
+            "actor_term_seen": self._actor_term_seen,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = state["updates"]
+        self.version = state["version"]
+        self._actor_term_seen = state["actor_term_seen"]
+
+
+def policy_lag(batch: TensorDictBase, version: int) -> float:
+    """How many publications behind the learner the sampled data's policies were, on average."""
+    return float(version - batch.get(VERSION_KEY).double().mean())

@@ -1,0 +1,232 @@
+"""The training loop: collectors insert, the rate limiter admits updates, the learner publishes.
+
+    for each batch a worker has written into the shared buffer:
+        frames += batch
+        for each update the limiter admits:  learner.update(sample)  [publish every N]
+        log / evaluate / checkpoint when due
+
+Collectors cannot run ahead: a worker collects its next batch only after the loop has taken
+its last one, so the tolerance of the update-to-data ratio is one batch per worker.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import random
+import signal
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torchrl.record.loggers import TensorboardLogger
+from tqdm import tqdm
+
+from collectors.envs import EnvInfo, inspect_env, make_env
+from collectors.factory import make_collector
+from pipeline.buffer import make_replay_buffer
+from pipeline.builder import make_learner, make_loss, make_worker_policy
+from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
+from pipeline.config import TrainConfig
+from pipeline.evaluation import evaluate
+from pipeline.learner import policy_lag
+
+log = logging.getLogger("offpolicy")
+
+
+class Terminated(Exception):
+    """SIGTERM, raised in the main thread so that the loop ends like on Ctrl-C."""
+
+
+@dataclass
+class SamplesPerInsert:
+    """Reverb-style rate limiter: updates ≈ ``ratio`` × (frames − ``min_frames``)."""
+
+    ratio: float
+    min_frames: int
+
+    def updates_due(self, frames: int, updates: int) -> int:
+        if frames < self.min_frames:
+            return 0
+        return max(0, math.floor(self.ratio * (frames - self.min_frames)) - updates)
+
+    def measured(self, frames: int, updates: int) -> float:
+        return updates / max(1, frames - self.min_frames)
+
+
+@dataclass
+class Progress:
+    """The run's counters: saved in every checkpoint, restored on resume."""
+
+    frames: int = 0
+    updates: int = 0
+    wall_time_s: float = 0.0
+    eval_return_mean: float = float("nan")
+    eval_return_std: float = float("nan")
+    last_eval_frames: int = 0
+    last_checkpoint_frames: int = 0
+    last_log_frames: int = 0
+
+
+def default_run_dir(cfg: TrainConfig) -> Path:
+    return Path("runs") / f"{cfg.algo.name}-{cfg.env}-{datetime.now():%Y%m%d-%H%M%S}"
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json."""
+    info = inspect_env(cfg.env)
+    run_dir = Path(cfg.resume or cfg.run_dir or default_run_dir(cfg))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+    _seed(cfg.seed)
+
+    learner = make_learner(cfg, make_loss(cfg, info))
+    policy = make_worker_policy(cfg, info, learner)
+    replay_buffer = make_replay_buffer(cfg.replay.capacity, cfg.algo.batch_size, run_dir / "buffer")
+    checkpointer = Checkpointer(run_dir / "checkpoints")
+    progress = Progress()
+    if cfg.resume:
+        progress = _restore(checkpointer, learner, replay_buffer, policy)
+    limiter = SamplesPerInsert(cfg.utd_ratio, max(cfg.init_random_frames, cfg.algo.batch_size))
+    eval_actor = copy.deepcopy(policy.module[0])
+    eval_env = make_env(cfg.env)
+    eval_env.set_seed(cfg.seed + 10_000)
+    logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
+
+    collector = make_collector(
+        cfg.env,
+        policy,
+        replay_buffer,
+        workers=cfg.collector.workers,
+        envs_per_worker=cfg.collector.envs_per_worker,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        sync=cfg.collector.sync,
+        init_random_frames=max(0, cfg.init_random_frames - progress.frames),
+        seed=cfg.seed + progress.frames,
+    )
+    frames_per_iter = cfg.collector.frames_per_batch * (cfg.collector.workers if cfg.collector.sync else 1)
+    bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
+    start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
+    wall_before = progress.wall_time_s
+    exit_code = 0
+    previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        for _ in collector:
+            progress.frames += frames_per_iter
+            stats = None
+            for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                batch = replay_buffer.sample()
+                stats = learner.update(batch)
+                if learner.updates % cfg.publish_every == 0:
+                    collector.update_policy_weights_(learner.publish(policy))
+            progress.updates = learner.updates
+            elapsed = time.monotonic() - start
+            rates = {
+                "env_frames_per_s": (progress.frames - start_frames) / elapsed,
+                "updates_per_s": (learner.updates - start_updates) / elapsed,
+                "utd_ratio": limiter.measured(progress.frames, learner.updates),
+            }
+            if stats is not None and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
+                progress.last_log_frames = progress.frames
+                _log_train(logger, progress.frames, stats, rates, policy_lag(batch, learner.version), len(replay_buffer))
+            if progress.frames - progress.last_eval_frames >= cfg.eval_every:
+                _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
+            if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
+                progress.wall_time_s = wall_before + time.monotonic() - start
+                _checkpoint(checkpointer, learner, replay_buffer, progress)
+            bar.update(frames_per_iter)
+            bar.set_postfix(
+                fps=f"{rates['env_frames_per_s']:.0f}",
+                ups=f"{rates['updates_per_s']:.0f}",
+                eval=f"{progress.eval_return_mean:.1f}",
+            )
+            if progress.frames >= cfg.total_frames:
+                break
+    except KeyboardInterrupt:
+        exit_code = 130
+    except Terminated:
+        exit_code = 143
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
+        bar.close()
+        collector.shutdown()
+    progress.wall_time_s = wall_before + time.monotonic() - start
+    if exit_code == 0 and progress.last_eval_frames != progress.frames:
+        _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
+    final = _checkpoint(checkpointer, learner, replay_buffer, progress)
+    eval_env.close()
+    summary = {
+        "algo": cfg.algo.name,
+        "env": cfg.env,
+        "loss": cfg.loss or type(learner.loss).__name__,
+        "frames": progress.frames,
+        "updates": learner.updates,
+        "wall_time_s": progress.wall_time_s,
+        **rates,
+        "eval_return_mean": progress.eval_return_mean,
+        "eval_return_std": progress.eval_return_std,
+        "policy_version": learner.version,
+        "buffer_size": len(replay_buffer),
+        "exit_code": exit_code,
+        "run_dir": str(run_dir),
+        "checkpoint": str(final),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    logger.experiment.flush()
+    logger.experiment.close()
+    return summary
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _seed(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _log_train(logger, frames: int, stats, rates: dict, lag: float, buffer_size: int) -> None:
+    for key, value in stats.items():
+        logger.log_scalar(f"train/{key}", float(value), step=frames)
+    for key, value in rates.items():
+        logger.log_scalar(f"perf/{key}", value, step=frames)
+    logger.log_scalar("train/policy_lag", lag, step=frames)
+    logger.log_scalar("train/buffer_size", buffer_size, step=frames)
+
+
+def _evaluate(cfg: TrainConfig, info: EnvInfo, learner, eval_actor, eval_env, logger, progress: Progress) -> None:
+    learner.load_actor(eval_actor)
+    mean, std = evaluate(eval_actor, eval_env, cfg.eval_episodes, info.max_episode_steps or 1000)
+    progress.eval_return_mean, progress.eval_return_std = mean, std
+    progress.last_eval_frames = progress.frames
+    logger.log_scalar("eval/return_mean", mean, step=progress.frames)
+    logger.log_scalar("eval/return_std", std, step=progress.frames)
+
+
+def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Progress) -> Path:
+    progress.last_checkpoint_frames = progress.frames
+    return checkpointer.save(
+        progress.frames, {"learner": learner.state_dict(), "progress": asdict(progress)}, replay_buffer
+    )
+
+
+def _restore(checkpointer: Checkpointer, learner, replay_buffer, policy) -> Progress:
+    path = checkpointer.latest()
+    if path is None:
+        raise FileNotFoundError(f"resume: no complete checkpoint under {checkpointer.root}")
+    state = load_state(path)
+    learner.load_state_dict(state["learner"])
+    replay_buffer.loads(path / "buffer")
+    set_rng_state(state["rng"])
+    learner.publish(policy)
+    progress = Progress(**state["progress"])
+    log.info("resumed from %s at %d frames, %d updates", path, progress.frames, progress.updates)
+    return progress

@@ -1,0 +1,784 @@
+"""Tests of the DDPG / TD3 / SAC losses: equivalence with TorchRL, gradient routing, the batch
+contract, the tanh-normal log-probability, temperature, target updates and the TD target."""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+
+import pytest
+import torch
+import torchrl.objectives as trl
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
+from torchrl.modules.distributions.utils import rsample_and_log_prob
+from torchrl.objectives import SoftUpdate, ValueEstimators
+
+from losses import (
+    BatchError,
+    DDPGLoss,
+    SACLoss,
+    TD3Loss,
+    make_deterministic_actor,
+    make_qvalue,
+    make_tanh_normal_actor,
+    make_value,
+    mlp,
+)
+from losses.sac import tanh_normal_rsample
+
+OBS, ACT, WIDTH = 3, 2, 32
+GAMMA = 0.9  # not TorchRL's default 0.99, so a gamma that is not passed through shows up
+
+
+def box(dim: int = ACT, asymmetric: bool = False) -> Bounded:
+    if asymmetric:
+        low = torch.tensor([-2.0, 0.0, -1.0, -0.5, -3.0, 1.0])[:dim]
+        high = torch.tensor([1.0, 3.0, 1.0, 0.5, -1.0, 4.0])[:dim]
+        return Bounded(low, high, shape=(dim,))
+    return Bounded(-torch.ones(dim), torch.ones(dim), shape=(dim,))
+
+
+def make_batch(
+    batch_size: int,
+    obs_dim: int = OBS,
+    act_dim: int = ACT,
+    spec: Bounded | None = None,
+    terminated: torch.Tensor | None = None,
+    truncated: torch.Tensor | None = None,
+) -> TensorDict:
+    """A random transition batch with the keys of the plug-in contract (done = terminated | truncated)."""
+    spec = box(act_dim) if spec is None else spec
+    low, high = spec.space.low, spec.space.high
+    if terminated is None:
+        terminated = torch.rand(batch_size, 1) < 0.2
+    if truncated is None:
+        truncated = torch.rand(batch_size, 1) < 0.1
+    return TensorDict(
+        {
+            "observation": torch.randn(batch_size, obs_dim),
+            "action": low + (high - low) * torch.rand(batch_size, act_dim),
+            "next": {
+                "observation": torch.randn(batch_size, obs_dim),
+                "reward": torch.randn(batch_size, 1),
+                "done": terminated | truncated,
+                "terminated": terminated,
+            },
+        },
+        batch_size=[batch_size],
+    )
+
+
+@torch.no_grad()
+def copy_params(dst, src) -> None:
+    """dst ← src, key by key; the two must hold exactly the same keys and shapes."""
+    src_keys = set(src.keys(True, True))
+    assert set(dst.keys(True, True)) == src_keys
+    for key in src_keys:
+        dst.get(key).copy_(src.get(key))
+
+
+@torch.no_grad()
+def perturb(loss, name: str, scale: float = 0.1) -> None:
+    """Move ``target_<name>`` away from ``<name>``; buffers (e.g. action bounds) stay as they are."""
+    online, target = getattr(loss, name), getattr(loss, "target_" + name)
+    for key in online.keys(True, True):
+        if online.get(key).requires_grad:
+            target.get(key).add_(scale * torch.randn_like(target.get(key)))
+    assert_differs(target, online)
+
+
+def assert_differs(a, b) -> None:
+    assert any(not torch.equal(a.get(k), b.get(k)) for k in a.keys(True, True))
+
+
+def with_updater(loss):
+    """TorchRL warns about target networks without an updater: give every loss one."""
+    SoftUpdate(loss, tau=0.005)
+    return loss
+
+
+_GROUP = {
+    "actor_network_params": "actor",
+    "qvalue_network_params": "qvalue",
+    "value_network_params": "value",
+    "log_alpha": "log_alpha",
+}
+
+
+def grad_groups(loss, term: torch.Tensor) -> set[str]:
+    """The parameter groups that receive a non-None, nonzero gradient from ``term`` alone."""
+    named = list(loss.named_parameters())
+    assert {_GROUP[n.split(".")[0]] for n, _ in named}  # every parameter belongs to a known group
+    if not term.requires_grad:
+        return set()
+    grads = torch.autograd.grad(term, [p for _, p in named], allow_unused=True, retain_graph=True)
+    return {
+        _GROUP[n.split(".")[0]] for (n, _), g in zip(named, grads) if g is not None and g.abs().sum() > 0
+    }
+
+
+def rel_close(ours: float, theirs: float, rtol: float = 0.02, atol: float = 0.0) -> bool:
+    return abs(ours - theirs) <= rtol * abs(theirs) + atol
+
+
+# --------------------------------------------------------------------------------------------
+# 1. Equivalence with TorchRL on the same weights and batch
+# --------------------------------------------------------------------------------------------
+
+
+def test_ddpg_matches_torchrl():
+    torch.manual_seed(0)
+    spec = box(asymmetric=True)
+    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
+    ours = with_updater(DDPGLoss(actor, q, gamma=GAMMA))
+    theirs = trl.DDPGLoss(copy.deepcopy(actor), copy.deepcopy(q), loss_function="l2", delay_actor=True)
+    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    with_updater(theirs)
+    perturb(ours, "actor_network_params")
+    perturb(ours, "qvalue_network_params")
+    assert ours.qvalue_network_params.batch_size == (1,)
+    copy_params(theirs.actor_network_params, ours.actor_network_params)
+    copy_params(theirs.target_actor_network_params, ours.target_actor_network_params)
+    copy_params(theirs.value_network_params, ours.qvalue_network_params[0])
+    copy_params(theirs.target_value_network_params, ours.target_qvalue_network_params[0])
+
+    batch = make_batch(256, spec=spec)
+    out, ref = ours(batch), theirs(batch.clone())
+    torch.testing.assert_close(out["loss_qvalue"], ref["loss_value"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["q_target"], ref["target_value"].mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_td3_matches_torchrl():
+    torch.manual_seed(1)
+    spec = box(asymmetric=True)
+    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
+    ours = with_updater(TD3Loss(actor, q, policy_delay=1, policy_noise=0.0, gamma=GAMMA))
+    theirs = trl.TD3Loss(
+        copy.deepcopy(actor),
+        copy.deepcopy(q),
+        action_spec=spec,
+        policy_noise=0.0,
+        noise_clip=0.0,
+        loss_function="l2",
+    )
+    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    with_updater(theirs)
+    perturb(ours, "actor_network_params")
+    perturb(ours, "qvalue_network_params")
+    assert ours.qvalue_network_params.batch_size == (2,)
+    for name in (
+        "actor_network_params",
+        "target_actor_network_params",
+        "qvalue_network_params",
+        "target_qvalue_network_params",
+    ):
+        copy_params(getattr(theirs, name), getattr(ours, name))
+
+    batch = make_batch(256, spec=spec)
+    out, ref = ours(batch), theirs(batch.clone())
+    torch.testing.assert_close(out["loss_qvalue"], ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["q_target"], ref["target_value"].mean(), rtol=1e-5, atol=1e-6)
+
+
+def _sac_pair(version: int, spec: Bounded, alpha_init: float, fixed_alpha: bool):
+    """Our SACLoss and TorchRL's on the same weights; targets perturbed away from the online nets."""
+    actor = make_tanh_normal_actor(OBS, spec, WIDTH)
+    q = make_qvalue(OBS, ACT, WIDTH)
+    value = make_value(OBS, WIDTH) if version == 1 else None
+    kwargs = dict(alpha_init=alpha_init, fixed_alpha=fixed_alpha)
+    ours = with_updater(SACLoss(actor, q, value, gamma=GAMMA, **kwargs))
+    theirs = trl.SACLoss(
+        copy.deepcopy(actor),
+        copy.deepcopy(q),
+        copy.deepcopy(value),
+        loss_function="l2",
+        delay_qvalue=version == 2,
+        **kwargs,
+    )
+    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    with_updater(theirs)
+    copy_params(theirs.actor_network_params, ours.actor_network_params)
+    if version == 2:
+        perturb(ours, "qvalue_network_params")
+        copy_params(theirs.target_qvalue_network_params, ours.target_qvalue_network_params)
+    else:
+        # Identical twin critics: TorchRL trains each on half of the batch, see the v1 test.
+        with torch.no_grad():
+            for p in ours.qvalue_network_params.values(True, True):
+                p[1] = p[0]
+        perturb(ours, "value_network_params")
+        copy_params(theirs.value_network_params, ours.value_network_params)
+        copy_params(theirs.target_value_network_params, ours.target_value_network_params)
+    copy_params(theirs.qvalue_network_params, ours.qvalue_network_params)
+    return ours, theirs
+
+
+def _mean_losses(loss, batch, keys, seeds) -> dict[str, float]:
+    totals = dict.fromkeys(keys, 0.0)
+    for seed in seeds:
+        torch.manual_seed(seed)
+        out = loss(batch.clone())
+        for k in keys:
+            totals[k] += out[k].item() / len(seeds)
+    return totals
+
+
+def test_sac_v2_matches_torchrl_in_expectation():
+    torch.manual_seed(2)
+    spec = box(asymmetric=True)
+    ours, theirs = _sac_pair(2, spec, alpha_init=0.5, fixed_alpha=False)
+    batch = make_batch(8192, spec=spec)
+    keys = ("loss_qvalue", "loss_actor", "loss_alpha")
+    # Independent random streams on the two sides: agreement in expectation, not draw by draw.
+    mine = _mean_losses(ours, batch, keys, seeds=range(3))
+    ref = _mean_losses(theirs, batch, keys, seeds=range(100, 103))
+    for k in keys:
+        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
+    assert abs(ref["loss_alpha"]) > 0.1 and abs(ref["loss_actor"]) > 0.1  # not vacuous near 0
+
+
+def test_sac_v1_matches_torchrl():
+    torch.manual_seed(3)
+    spec = box(asymmetric=True)
+    ours, theirs = _sac_pair(1, spec, alpha_init=0.2, fixed_alpha=True)
+    batch = make_batch(8192, spec=spec)
+    # TorchRL's v1 reshapes the batch into num_qvalue_nets chunks and trains Q_i on chunk i only;
+    # ours (Haarnoja et al. 2018) trains every Q_i on the whole batch and sums over the critics. With
+    # identical critics, ours is exactly num_qvalue_nets × theirs: the v1 target r + γ(1−d)V⁻(s')
+    # draws no action.
+    out, ref = ours(batch), theirs(batch.clone())
+    torch.testing.assert_close(out["loss_qvalue"], ours.num_qvalue_nets * ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
+    assert ours.num_qvalue_nets == 2
+    keys = ("loss_value", "loss_actor")
+    mine = _mean_losses(ours, batch, keys, seeds=range(3))
+    ref = _mean_losses(theirs, batch, keys, seeds=range(100, 103))
+    for k in keys:
+        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
+
+
+# --------------------------------------------------------------------------------------------
+# 2. Each loss term reaches only its own parameters
+# --------------------------------------------------------------------------------------------
+
+
+def _build(kind: str, spec: Bounded | None = None, **kwargs):
+    spec = box() if spec is None else spec
+    torch.manual_seed(10)
+    if kind in ("sac", "sac_v1"):
+        value = make_value(OBS, WIDTH) if kind == "sac_v1" else None
+        loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), value, **kwargs)
+    elif kind == "td3":
+        loss = TD3Loss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), **kwargs)
+    elif kind == "ddpg":
+        loss = DDPGLoss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), **kwargs)
+    else:
+        raise ValueError(kind)
+    return with_updater(loss)
+
+
+@pytest.mark.parametrize(
+    "kind, kwargs, expected",
+    [
+        ("sac", {}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}, "loss_alpha": {"log_alpha"}}),
+        (
+            "sac_v1",
+            {},
+            {
+                "loss_qvalue": {"qvalue"},
+                "loss_actor": {"actor"},
+                "loss_alpha": {"log_alpha"},
+                "loss_value": {"value"},
+            },
+        ),
+        (
+            "sac_v1",
+            {"fixed_alpha": True, "alpha_init": 0.2},
+            {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}, "loss_alpha": set(), "loss_value": {"value"}},
+        ),
+        ("td3", {"policy_delay": 2}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
+        ("ddpg", {}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
+    ],
+)
+def test_each_term_reaches_only_its_parameters(kind, kwargs, expected):
+    loss = _build(kind, **kwargs)
+    torch.manual_seed(11)
+    batch = make_batch(64)
+    out = loss(batch)
+    if kind == "td3":
+        assert "loss_actor" not in out.keys()
+        out = loss(batch)  # the second call is an actor step
+    assert {k for k in out.keys() if k.startswith("loss_")} == set(expected)
+    for term, groups in expected.items():
+        assert grad_groups(loss, out[term]) == groups, term
+    for k in out.keys():
+        if not k.startswith("loss_"):
+            assert not out[k].requires_grad, k  # diagnostics are detached
+
+
+# --------------------------------------------------------------------------------------------
+# 3. The input batch is read, never written
+# --------------------------------------------------------------------------------------------
+
+
+def _nonstandard_actor(net: nn.Module, spec: Bounded) -> ProbabilisticActor:
+    """A TanhNormal actor whose first module is a TensorDictSequential: not the fast path."""
+    module = TensorDictSequential(TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]))
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+    )
+
+
+@pytest.mark.parametrize("kind", ["sac", "sac_v1", "sac_slow", "td3", "ddpg"])
+def test_batch_is_unchanged(kind):
+    if kind == "sac_slow":
+        torch.manual_seed(12)
+        spec = box()
+        net = nn.Sequential(mlp(OBS, 2 * ACT, WIDTH), NormalParamExtractor())
+        loss = with_updater(SACLoss(_nonstandard_actor(net, spec), make_qvalue(OBS, ACT, WIDTH)))
+        assert loss._head is None
+    else:
+        loss = _build(kind, **({"policy_delay": 1} if kind == "td3" else {}))
+    torch.manual_seed(13)
+    batch = make_batch(32)
+    before = batch.clone()
+    out = loss(batch)
+    sum(v for k, v in out.items() if k.startswith("loss_") and v.requires_grad).backward()
+    assert sorted(batch.keys(True, True), key=str) == sorted(before.keys(True, True), key=str)
+    for key in before.keys(True, True):
+        assert torch.equal(batch.get(key), before.get(key)), key
+    assert "td_error" not in batch.keys()
+
+
+# --------------------------------------------------------------------------------------------
+# 4. The tanh-normal sample and its log-probability
+# --------------------------------------------------------------------------------------------
+
+
+def _exact_log_prob(loc, scale, low, high, u):
+    """log N(u; μ, σ) − log|da/du| with da/du from autograd, in float64."""
+    loc, scale, low, high = (t.double() for t in (loc, scale, low, high))
+    u = u.double().detach().requires_grad_(True)
+    a = (high + low) / 2 + (high - low) / 2 * torch.tanh(u)
+    (dadu,) = torch.autograd.grad(a.sum(), u)  # the Jacobian is diagonal
+    log_normal = torch.distributions.Normal(loc, scale).log_prob(u.detach())
+    return a.detach(), (log_normal - dadu.abs().log()).sum(-1)
+
+
+def test_tanh_normal_log_prob_is_the_change_of_variables():
+    torch.manual_seed(20)
+    spec = box(6, asymmetric=True)
+    low, high = spec.space.low, spec.space.high
+    loc = 1.5 * torch.randn(512, 6, dtype=torch.float64)
+    scale = (0.2 + torch.rand(512, 6, dtype=torch.float64))
+    torch.manual_seed(21)
+    action, log_prob = tanh_normal_rsample(loc, scale, low.double(), high.double())
+    torch.manual_seed(21)
+    u = loc + scale * torch.randn_like(loc)  # the same draw
+    assert u.abs().max() < 12  # moderate: the float64 autograd Jacobian is accurate
+    ref_action, ref_log_prob = _exact_log_prob(loc, scale, low, high, u)
+    torch.testing.assert_close(action, ref_action, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(log_prob, ref_log_prob, rtol=1e-9, atol=1e-9)
+
+    # float32, the training dtype, agrees with the float64 reference on its own draw
+    loc32, scale32 = loc.float(), scale.float()
+    torch.manual_seed(21)
+    action32, log_prob32 = tanh_normal_rsample(loc32, scale32, low, high)
+    torch.manual_seed(21)
+    u32 = loc32 + scale32 * torch.randn_like(loc32)
+    ref_action32, ref_log_prob32 = _exact_log_prob(loc32, scale32, low, high, u32)
+    assert action32.dtype == log_prob32.dtype == torch.float32
+    torch.testing.assert_close(action32.double(), ref_action32, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(log_prob32.double(), ref_log_prob32, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("mean", [50.0, -50.0, 1e4, -1e4])
+def test_tanh_normal_extreme_means_stay_bounded_and_finite(mean):
+    torch.manual_seed(22)
+    spec = box(6, asymmetric=True)
+    low, high = spec.space.low, spec.space.high
+    loc = torch.full((256, 6), mean, requires_grad=True)
+    scale = torch.full((256, 6), 1.0, requires_grad=True)
+    torch.manual_seed(23)
+    action, log_prob = tanh_normal_rsample(loc, scale, low, high)
+    assert torch.isfinite(action).all() and torch.isfinite(log_prob).all()
+    assert ((action >= low) & (action <= high)).all()
+    loc.grad = None
+    log_prob.sum().backward()
+    assert torch.isfinite(loc.grad).all() and torch.isfinite(scale.grad).all()
+    if abs(mean) <= 50:
+        # −log(1 − tanh²u) = 2 log cosh u, exact in float64 for |u| ≲ 700
+        torch.manual_seed(23)
+        u = (loc + scale * torch.randn_like(loc)).detach().double()
+        ref = (
+            torch.distributions.Normal(loc.detach().double(), 1.0).log_prob(u)
+            - ((high - low) / 2).double().log()
+            + 2 * torch.cosh(u).log()
+        ).sum(-1)
+        torch.testing.assert_close(log_prob.detach().double(), ref, rtol=1e-5, atol=1e-2)
+
+
+def test_tanh_normal_matches_torchrl_rsample_and_log_prob():
+    torch.manual_seed(24)
+    spec = box(6, asymmetric=True)
+    low, high = spec.space.low, spec.space.high
+    loc, scale = torch.randn(1024, 6), 0.2 + torch.rand(1024, 6)
+    torch.manual_seed(25)
+    action, log_prob = tanh_normal_rsample(loc, scale, low, high)
+    torch.manual_seed(25)  # the same draw: both sample loc + scale · N(0, 1)
+    ref_action, ref_log_prob = rsample_and_log_prob(TanhNormal(loc, scale, low=low, high=high))
+    torch.testing.assert_close(action, ref_action, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(log_prob, ref_log_prob, rtol=1e-4, atol=1e-4)
+
+
+def test_torchrl_log_prob_of_a_saturated_action_is_wrong():
+    """Why the fast path scores the pre-tanh sample: inverting a saturated tanh loses u."""
+    torch.manual_seed(26)
+    loc, scale = torch.full((64, 2), 20.0), torch.full((64, 2), 0.5)
+    low, high = -torch.ones(2), torch.ones(2)
+    torch.manual_seed(27)
+    action, log_prob = tanh_normal_rsample(loc, scale, low, high)
+    assert (action.abs() == 1).all()  # saturated in float32
+    torch.manual_seed(27)
+    u = loc + scale * torch.randn_like(loc)
+    exact = (torch.distributions.Normal(loc.double(), 0.5).log_prob(u.double()) + 2 * torch.cosh(u.double()).log()).sum(-1)
+    torch.testing.assert_close(log_prob.double(), exact, rtol=1e-5, atol=1e-2)
+    plain = TanhNormal(loc, scale, low=low, high=high).log_prob(action)
+    assert ((plain.double() - exact).abs() > 10).all()
+
+
+def test_slow_actor_path_matches_fast_path_in_expectation():
+    torch.manual_seed(28)
+    spec = box(asymmetric=True)
+    net = nn.Sequential(mlp(OBS, 2 * ACT, WIDTH), NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
+    fast_actor = ProbabilisticActor(
+        TensorDictModule(copy.deepcopy(net), in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+    )
+    q = make_qvalue(OBS, ACT, WIDTH)
+    fast = with_updater(SACLoss(fast_actor, q, alpha_init=0.5, gamma=GAMMA))
+    slow = with_updater(SACLoss(_nonstandard_actor(copy.deepcopy(net), spec), copy.deepcopy(q), alpha_init=0.5, gamma=GAMMA))
+    assert fast._head is not None and slow._head is None
+    perturb(fast, "qvalue_network_params")
+    copy_params(slow.qvalue_network_params, fast.qvalue_network_params)
+    copy_params(slow.target_qvalue_network_params, fast.target_qvalue_network_params)
+    a = [p for p in fast.actor_network_params.values(True, True)]
+    b = [p for p in slow.actor_network_params.values(True, True)]
+    assert len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
+
+    batch = make_batch(8192, spec=spec)
+    keys = ("loss_qvalue", "loss_actor", "loss_alpha", "entropy")
+    mine = _mean_losses(fast, batch, keys, seeds=range(3))
+    ref = _mean_losses(slow, batch, keys, seeds=range(100, 103))
+    for k in keys:
+        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
+
+
+# --------------------------------------------------------------------------------------------
+# 5. Temperature: target entropy and the direction of α
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dim", [1, 6])
+def test_target_entropy_defaults_to_minus_action_dim(dim):
+    torch.manual_seed(30)
+    spec = box(dim)
+    loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, dim, WIDTH))
+    assert loss.target_entropy.item() == -float(dim)
+    loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, dim, WIDTH), target_entropy=0.5)
+    assert loss.target_entropy.item() == 0.5
+
+
+def _force_scale(loss: SACLoss, raw: float) -> None:
+    """Make the policy's pre-softplus scale output the constant ``raw`` (loc 0)."""
+    last = [m for m in loss.actor_network.modules() if isinstance(m, nn.Linear)][-1]
+    key = [k for k in loss.actor_network_params.keys(True, True)]
+    weight_key = [k for k in key if k[-1] == "weight"][-1]
+    bias_key = [k for k in key if k[-1] == "bias"][-1]
+    assert loss.actor_network_params.get(bias_key).shape == last.bias.shape == (2 * ACT,)
+    with torch.no_grad():
+        loss.actor_network_params.get(weight_key).zero_()
+        bias = loss.actor_network_params.get(bias_key)
+        bias[:ACT] = 0.0
+        bias[ACT:] = raw
+
+
+@pytest.mark.parametrize(
+    "raw_scale, target_entropy, rises",
+    [
+        (-30.0, "auto", True),  # σ ≈ 1e-4: entropy ≈ −15 < −dim(A), α must rise
+        (0.0, 50.0, True),  # any policy is below a target of +50
+        (0.0, -50.0, False),  # σ ≈ 1: entropy ≈ 1 > −50, α must fall
+    ],
+)
+def test_alpha_moves_towards_the_target_entropy(raw_scale, target_entropy, rises):
+    loss = _build("sac", alpha_init=0.5, target_entropy=target_entropy)
+    _force_scale(loss, raw_scale)
+    torch.manual_seed(31)
+    out = loss(make_batch(256))
+    entropy = out["entropy"].item()
+    assert (entropy < loss.target_entropy.item()) == rises
+    opt = torch.optim.SGD([loss.log_alpha], lr=0.01)
+    before = loss.log_alpha.item()
+    opt.zero_grad()
+    out["loss_alpha"].backward()
+    opt.step()
+    after = loss.log_alpha.item()
+    assert (after > before) if rises else (after < before)
+    # d loss_alpha / d log α = H − H₀
+    assert loss.log_alpha.grad.item() == pytest.approx(entropy - loss.target_entropy.item(), rel=1e-5)
+
+
+def test_fixed_alpha_does_not_move():
+    loss = _build("sac", fixed_alpha=True, alpha_init=0.2)
+    assert "log_alpha" in dict(loss.named_buffers())
+    assert "log_alpha" not in dict(loss.named_parameters())
+    torch.manual_seed(32)
+    out = loss(make_batch(64))
+    assert not out["loss_alpha"].requires_grad
+    assert out["alpha"].item() == pytest.approx(0.2)
+    opt = torch.optim.Adam(loss.parameters(), lr=0.1)
+    total = sum(v for k, v in out.items() if k.startswith("loss_") and v.requires_grad)
+    total.backward()
+    opt.step()
+    assert loss.log_alpha.item() == pytest.approx(math.log(0.2))
+    assert loss(make_batch(64))["alpha"].item() == pytest.approx(0.2)
+
+
+# --------------------------------------------------------------------------------------------
+# 6. Soft target updates
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kind, targets",
+    [
+        ("sac", ["qvalue_network_params"]),
+        ("sac_v1", ["value_network_params"]),
+        ("td3", ["actor_network_params", "qvalue_network_params"]),
+        ("ddpg", ["actor_network_params", "qvalue_network_params"]),
+    ],
+)
+def test_soft_update_moves_targets_by_tau(kind, targets):
+    loss = _build(kind)
+    names = {n.removeprefix("target_") for n, _ in loss.named_children() if n.startswith("target_")}
+    assert names == set(targets)
+    # TorchRL's updater copies online → target when it is built (init_), so build it first, then
+    # move the targets away from the online nets.
+    updater = SoftUpdate(loss, tau=0.1)
+    torch.manual_seed(40)
+    for name in targets:
+        perturb(loss, name, 0.5)
+    old = {n: getattr(loss, "target_" + n).clone() for n in targets}
+    online = {n: getattr(loss, n).clone() for n in targets}
+    for n in targets:
+        assert_differs(old[n], online[n])
+    updater.step()
+    for n in targets:
+        target = getattr(loss, "target_" + n)
+        for key in old[n].keys(True, True):
+            expected = 0.9 * old[n].get(key) + 0.1 * online[n].get(key)
+            torch.testing.assert_close(target.get(key), expected, rtol=1e-6, atol=1e-7)
+            torch.testing.assert_close(getattr(loss, n).get(key), online[n].get(key), rtol=0, atol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# 7. TD3's delayed actor term
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("delay, actor_calls", [(2, [2, 4, 6]), (3, [3, 6]), (1, [1, 2, 3, 4, 5, 6])])
+def test_td3_actor_term_every_policy_delay_calls(delay, actor_calls):
+    loss = _build("td3", policy_delay=delay)
+    torch.manual_seed(50)
+    batch = make_batch(16)
+    present = [i for i in range(1, 7) if "loss_actor" in loss(batch).keys()]
+    assert present == actor_calls
+
+
+def test_ddpg_actor_term_every_call():
+    loss = _build("ddpg")
+    torch.manual_seed(51)
+    batch = make_batch(16)
+    assert all("loss_actor" in loss(batch).keys() for _ in range(3))
+
+
+@pytest.mark.parametrize("delay, calls_before", [(2, 1), (3, 4)])
+def test_td3_phase_survives_state_dict(delay, calls_before):
+    loss = _build("td3", policy_delay=delay)
+    torch.manual_seed(52)
+    batch = make_batch(16)
+    for _ in range(calls_before):
+        loss(batch)
+    resumed = _build("td3", policy_delay=delay)
+    resumed.load_state_dict(loss.state_dict())
+    expected = [i for i in range(calls_before + 1, calls_before + 7) if i % delay == 0]
+    got_resumed = [i for i in range(calls_before + 1, calls_before + 7) if "loss_actor" in resumed(batch).keys()]
+    got_original = [i for i in range(calls_before + 1, calls_before + 7) if "loss_actor" in loss(batch).keys()]
+    assert got_resumed == got_original == expected
+
+
+# --------------------------------------------------------------------------------------------
+# 8. Termination stops the bootstrap, truncation does not
+# --------------------------------------------------------------------------------------------
+
+
+def _all(value: bool, n: int) -> torch.Tensor:
+    return torch.full((n, 1), value, dtype=torch.bool)
+
+
+@pytest.mark.parametrize("kind", ["sac", "sac_v1", "td3", "ddpg"])
+def test_terminated_target_is_the_reward(kind):
+    loss = _build(kind, gamma=GAMMA)
+    torch.manual_seed(60)
+    batch = make_batch(64, terminated=_all(True, 64), truncated=_all(False, 64))
+    out = loss(batch)
+    assert out["q_target"].item() == pytest.approx(batch["next", "reward"].mean().item(), abs=1e-6)
+    # truncation only: done but not terminated, so the target bootstraps
+    batch = make_batch(64, terminated=_all(False, 64), truncated=_all(True, 64))
+    assert batch["next", "done"].all()
+    out = loss(batch)
+    assert abs(out["q_target"].item() - batch["next", "reward"].mean().item()) > 1e-3
+
+
+def test_truncated_target_bootstraps_exactly():
+    """TD3 without smoothing noise: y = r + γ min_i Q⁻_i(s', μ⁻(s')), computed here module by module."""
+    loss = _build("td3", gamma=GAMMA, policy_noise=0.0)
+    torch.manual_seed(61)
+    perturb(loss, "actor_network_params")
+    perturb(loss, "qvalue_network_params")
+    batch = make_batch(64, terminated=_all(False, 64), truncated=_all(True, 64))
+    nxt = batch["next"].select("observation").clone()
+    with torch.no_grad():
+        with loss.target_actor_network_params.to_module(loss.actor_network):
+            next_action = loss.actor_network(nxt)["action"]
+        qs = []
+        for i in range(loss.num_qvalue_nets):
+            td = TensorDict(observation=nxt["observation"], action=next_action, batch_size=[64])
+            with loss.target_qvalue_network_params[i].to_module(loss.qvalue_network):
+                qs.append(loss.qvalue_network(td)["state_action_value"].squeeze(-1))
+    expected = batch["next", "reward"].squeeze(-1) + GAMMA * torch.stack(qs).min(0).values
+    out = loss(batch)
+    torch.testing.assert_close(out["q_target"], expected.mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_td_target_masks_terminated_rows_only():
+    loss = _build("sac", gamma=GAMMA)
+    torch.manual_seed(62)
+    terminated = torch.tensor([[True], [False], [False], [True]])
+    truncated = torch.tensor([[False], [True], [False], [True]])
+    batch = make_batch(4, terminated=terminated, truncated=truncated)
+    next_value = torch.tensor([5.0, 5.0, 5.0, 5.0])
+    reward = batch["next", "reward"].squeeze(-1)
+    expected = reward + GAMMA * 5.0 * torch.tensor([0.0, 1.0, 1.0, 0.0])
+    torch.testing.assert_close(loss.td_target(batch, next_value), expected)
+
+
+# --------------------------------------------------------------------------------------------
+# 9. Bad batches name the culprit
+# --------------------------------------------------------------------------------------------
+
+KINDS = ["sac", "sac_v1", "td3", "ddpg"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize(
+    "key", ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated")]
+)
+def test_missing_key_raises_batch_error(kind, key):
+    loss = _build(kind)
+    torch.manual_seed(70)
+    batch = make_batch(8).exclude(key)
+    with pytest.raises(BatchError, match=re.escape(repr(key))):
+        loss(batch)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_wrong_observation_size_raises_batch_error(kind):
+    loss = _build(kind)
+    torch.manual_seed(71)
+    with pytest.raises(BatchError, match="'observation'"):
+        loss(make_batch(8, obs_dim=5))
+    batch = make_batch(8)
+    batch["next", "observation"] = torch.randn(8, 5)
+    with pytest.raises(BatchError, match=re.escape("('next', 'observation')")):
+        loss(batch)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_wrong_action_size_raises_batch_error(kind):
+    loss = _build(kind)
+    torch.manual_seed(72)
+    batch = make_batch(8)
+    batch["action"] = torch.rand(8, ACT + 1)
+    with pytest.raises(BatchError, match="'action'"):
+        loss(batch)
+
+
+# --------------------------------------------------------------------------------------------
+# 10. TorchRL-built networks plug in
+# --------------------------------------------------------------------------------------------
+
+
+def _torchrl_q() -> ValueOperator:
+    return ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH]), in_keys=["observation", "action"])
+
+
+def _assert_trains(loss, batch, groups: set[str]) -> None:
+    out = loss(batch)
+    for k in out.keys():
+        assert torch.isfinite(out[k]).all(), k
+    total = sum(v for k, v in out.items() if k.startswith("loss_") and v.requires_grad)
+    total.backward()
+    reached = set()
+    for n, p in loss.named_parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all(), n
+        if p.grad is not None and p.grad.abs().sum() > 0:
+            reached.add(_GROUP[n.split(".")[0]])
+    assert reached == groups
+
+
+def test_torchrl_built_networks_plug_in():
+    torch.manual_seed(80)
+    spec = box(asymmetric=True)
+    policy_module = TensorDictModule(
+        nn.Sequential(MLP(in_features=OBS, out_features=2 * ACT, num_cells=[WIDTH, WIDTH]), NormalParamExtractor()),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        policy_module,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+    )
+    value = ValueOperator(MLP(in_features=OBS, out_features=1, num_cells=[WIDTH]), in_keys=["observation"])
+    batch = make_batch(32, spec=spec)
+
+    sac = with_updater(SACLoss(copy.deepcopy(actor), _torchrl_q()))
+    _assert_trains(sac, batch, {"actor", "qvalue", "log_alpha"})
+    sac_v1 = with_updater(SACLoss(copy.deepcopy(actor), _torchrl_q(), value))
+    _assert_trains(sac_v1, batch, {"actor", "qvalue", "log_alpha", "value"})
+
+    det_actor = TensorDictSequential(
+        TensorDictModule(MLP(in_features=OBS, out_features=ACT, num_cells=[WIDTH, WIDTH]), ["observation"], ["param"]),
+        TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
+    )
+    td3 = with_updater(TD3Loss(det_actor, _torchrl_q(), action_spec=spec, policy_delay=1))
+    _assert_trains(td3, batch, {"actor", "qvalue"})
+    ddpg = with_updater(DDPGLoss(copy.deepcopy(det_actor), _torchrl_q(), action_spec=spec))
+    _assert_trains(ddpg, batch, {"actor", "qvalue"})
