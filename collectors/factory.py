@@ -20,6 +20,7 @@ def make_collector(
     sync: bool,
     init_random_frames: int,
     seed: int,
+    pre_collect_hook=None,
 ):
     """``workers`` spawned processes, each stepping ``envs_per_worker`` batched envs.
 
@@ -39,6 +40,7 @@ def make_collector(
         init_random_frames=init_random_frames,
         replay_buffer=replay_buffer,
         device="cpu",
+        pre_collect_hook=pre_collect_hook,
     )
     collector.set_seed(seed)
     return collector

@@ -36,28 +36,13 @@ from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
 from pipeline.config import TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import policy_lag
+from pipeline.rate_limiter import InsertGate, SamplesPerInsert
 
 log = logging.getLogger("offpolicy")
 
 
 class Terminated(Exception):
     """SIGTERM, raised in the main thread so that the loop ends like on Ctrl-C."""
-
-
-@dataclass
-class SamplesPerInsert:
-    """Reverb-style rate limiter: updates ≈ ``ratio`` × (frames − ``min_frames``)."""
-
-    ratio: float
-    min_frames: int
-
-    def updates_due(self, frames: int, updates: int) -> int:
-        if frames < self.min_frames:
-            return 0
-        return max(0, math.floor(self.ratio * (frames - self.min_frames)) - updates)
-
-    def measured(self, frames: int, updates: int) -> float:
-        return updates / max(1, frames - self.min_frames)
 
 
 @dataclass
@@ -99,6 +84,8 @@ def train(cfg: TrainConfig) -> dict:
     eval_env.set_seed(cfg.seed + 10_000)
     logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
 
+    workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
+    gate = InsertGate(run_dir / "insert_gate", fpb, limiter.frames_consumed(learner.updates) + 2 * workers * fpb)
     collector = make_collector(
         cfg.env,
         policy,
@@ -109,8 +96,9 @@ def train(cfg: TrainConfig) -> dict:
         sync=cfg.collector.sync,
         init_random_frames=max(0, cfg.init_random_frames - progress.frames),
         seed=cfg.seed + progress.frames,
+        pre_collect_hook=gate,
     )
-    frames_per_iter = cfg.collector.frames_per_batch * (cfg.collector.workers if cfg.collector.sync else 1)
+    inserted_before = replay_buffer.write_count - progress.frames
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
     wall_before = progress.wall_time_s
@@ -118,7 +106,8 @@ def train(cfg: TrainConfig) -> dict:
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         for _ in collector:
-            progress.frames += frames_per_iter
+            new_frames = replay_buffer.write_count - inserted_before - progress.frames
+            progress.frames += new_frames
             stats = None
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                 batch = replay_buffer.sample()
@@ -126,6 +115,10 @@ def train(cfg: TrainConfig) -> dict:
                 if learner.updates % cfg.publish_every == 0:
                     collector.update_policy_weights_(learner.publish(policy))
             progress.updates = learner.updates
+            # One to two batches per worker ahead; claims a worker dropped (TorchRL skips a rollout
+            # when a message arrives mid-collection) are handed back so the gate never deadlocks.
+            lost = max(0, gate.claimed - inserted_before - progress.frames - workers * fpb)
+            gate.set_limit(limiter.frames_consumed(learner.updates) + 2 * workers * fpb + lost)
             elapsed = time.monotonic() - start
             rates = {
                 "env_frames_per_s": (progress.frames - start_frames) / elapsed,
@@ -140,7 +133,7 @@ def train(cfg: TrainConfig) -> dict:
             if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
                 progress.wall_time_s = wall_before + time.monotonic() - start
                 _checkpoint(checkpointer, learner, replay_buffer, progress)
-            bar.update(frames_per_iter)
+            bar.update(new_frames)
             bar.set_postfix(
                 fps=f"{rates['env_frames_per_s']:.0f}",
                 ups=f"{rates['updates_per_s']:.0f}",
@@ -155,7 +148,10 @@ def train(cfg: TrainConfig) -> dict:
     finally:
         signal.signal(signal.SIGTERM, previous_term)
         bar.close()
+        gate.open()
         collector.shutdown()
+    # Batches in flight at the stop were inserted too: the buffer is the truth.
+    progress.frames = replay_buffer.write_count - inserted_before
     progress.wall_time_s = wall_before + time.monotonic() - start
     if exit_code == 0 and progress.last_eval_frames != progress.frames:
         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)

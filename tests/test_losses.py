@@ -187,6 +187,32 @@ def test_td3_matches_torchrl():
     torch.testing.assert_close(out["q_target"], ref["target_value"].mean(), rtol=1e-5, atol=1e-6)
 
 
+def test_td3_smoothing_noise_matches_torchrl_in_expectation():
+    """On [-1, 1] bounds our noise, scaled by the half-range, is TorchRL's unscaled noise."""
+    torch.manual_seed(4)
+    spec = box()
+    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
+    kwargs = dict(policy_noise=0.5, noise_clip=0.3)
+    ours = with_updater(TD3Loss(actor, q, policy_delay=1, gamma=GAMMA, **kwargs))
+    theirs = trl.TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec, loss_function="l2", **kwargs)
+    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    with_updater(theirs)
+    perturb(ours, "actor_network_params", 0.5)
+    perturb(ours, "qvalue_network_params", 0.5)
+    for name in ("actor_network_params", "target_actor_network_params", "qvalue_network_params", "target_qvalue_network_params"):
+        copy_params(getattr(theirs, name), getattr(ours, name))
+    batch = make_batch(8192, spec=spec)
+    mine = _mean_losses(ours, batch, ("loss_qvalue", "q_target"), seeds=range(3))
+    ref = _mean_losses(theirs, batch, ("loss_qvalue", "target_value"), seeds=range(100, 103))
+    assert rel_close(mine["loss_qvalue"], ref["loss_qvalue"], rtol=0.005), (mine, ref)
+    assert rel_close(mine["q_target"], ref["target_value"], rtol=0.005), (mine, ref)
+    # the noise does move the target: without it, y is not the same
+    noiseless = with_updater(TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), policy_delay=1, gamma=GAMMA, policy_noise=0.0))
+    for name in ("actor_network_params", "target_actor_network_params", "qvalue_network_params", "target_qvalue_network_params"):
+        copy_params(getattr(noiseless, name), getattr(ours, name))
+    assert not rel_close(noiseless(batch)["q_target"].item(), ref["target_value"], rtol=0.005)
+
+
 def _sac_pair(version: int, spec: Bounded, alpha_init: float, fixed_alpha: bool):
     """Our SACLoss and TorchRL's on the same weights; targets perturbed away from the online nets."""
     actor = make_tanh_normal_actor(OBS, spec, WIDTH)
@@ -207,6 +233,10 @@ def _sac_pair(version: int, spec: Bounded, alpha_init: float, fixed_alpha: bool)
     copy_params(theirs.actor_network_params, ours.actor_network_params)
     if version == 2:
         perturb(ours, "qvalue_network_params")
+        with torch.no_grad():  # and shift Q⁻ by +1, so that a loss using Q instead of Q⁻ shows
+            out_bias = [v for k, v in ours.target_qvalue_network_params.items(True, True) if v.shape[-1:] == (1,)]
+            assert len(out_bias) == 1
+            out_bias[0].add_(1.0)
         copy_params(theirs.target_qvalue_network_params, ours.target_qvalue_network_params)
     else:
         # Identical twin critics: TorchRL trains each on half of the batch, see the v1 test.
@@ -226,7 +256,7 @@ def _mean_losses(loss, batch, keys, seeds) -> dict[str, float]:
         torch.manual_seed(seed)
         out = loss(batch.clone())
         for k in keys:
-            totals[k] += out[k].item() / len(seeds)
+            totals[k] += out[k].mean().item() / len(seeds)
     return totals
 
 

@@ -1,0 +1,85 @@
+"""Reverb-style rate limiting between the collectors and the learner.
+
+The learner keeps ``updates ≈ ratio × (frames − min_frames)``; the workers may insert at most
+``tolerance`` frames beyond what that ratio has consumed. TorchRL's multiprocess collectors do
+not bound this themselves: with a replay buffer, a worker whose queue slot is taken collects and
+inserts again every queue timeout while the learner is busy (measured: 9.2k frames in the buffer
+after 3k were handed to the loop), so the workers' side is gated here, from a pre-collect hook.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class SamplesPerInsert:
+    """The learner's side: how many updates the inserted frames admit."""
+
+    ratio: float
+    min_frames: int
+
+    def updates_due(self, frames: int, updates: int) -> int:
+        if frames < self.min_frames:
+            return 0
+        return max(0, math.floor(self.ratio * (frames - self.min_frames)) - updates)
+
+    def frames_consumed(self, updates: int) -> int:
+        """Frames that ``updates`` updates stand for: the point the workers may run ahead of."""
+        return self.min_frames + math.ceil(updates / self.ratio)
+
+    def measured(self, frames: int, updates: int) -> float:
+        return updates / max(1, frames - self.min_frames)
+
+
+class InsertGate:
+    """The workers' side: each batch claims its frames first and waits while none are left.
+
+    The state, [limit, claimed], lives in a small memory-mapped file so that the gate survives
+    any pickling into spawned workers; claims take an ``flock``. Installed as the TorchRL
+    collector's ``pre_collect_hook``. ``open()`` releases every waiting worker for shutdown.
+    """
+
+    def __init__(self, path: Path, frames_per_batch: int, limit: int):
+        self.path = Path(path)
+        self.frames_per_batch = frames_per_batch
+        np.array([limit, 0], dtype=np.int64).tofile(self.path)
+        self._state = None
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path, "frames_per_batch": self.frames_per_batch, "_state": None}
+
+    @property
+    def state(self) -> np.memmap:
+        if self._state is None:
+            self._state = np.memmap(self.path, dtype=np.int64, mode="r+", shape=(2,))
+        return self._state
+
+    def __call__(self) -> None:
+        state = self.state
+        with open(self.path, "rb") as lock:
+            while True:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                try:
+                    if state[1] + self.frames_per_batch <= state[0]:
+                        state[1] += self.frames_per_batch
+                        return
+                finally:
+                    fcntl.flock(lock, fcntl.LOCK_UN)
+                time.sleep(0.002)
+
+    def set_limit(self, limit: int) -> None:
+        self.state[0] = limit
+
+    def open(self) -> None:
+        self.state[0] = np.iinfo(np.int64).max // 2
+
+    @property
+    def claimed(self) -> int:
+        return int(self.state[1])
