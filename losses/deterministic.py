@@ -77,6 +77,7 @@ class TD3Loss(ActorCriticLoss):
                 self.target_qvalue_network_params, batch.get("next"), next_action
             ).min(0).values
             q_target = self.td_target(batch, q_next)
+        batch.set('td_error', q_target.detach())
         q = self.q_values(self.qvalue_network_params, batch, batch.get("action"))
         out = TensorDict(loss_qvalue=(q - q_target).pow(2).mean(-1).sum(0), batch_size=[])
         if self._calls % self.policy_delay == 0:

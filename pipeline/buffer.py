@@ -5,14 +5,20 @@ Workers extend it themselves (each one opens the same files); the learner sample
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> ReplayBuffer:
-    """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``."""
-    scratch_dir.mkdir(parents=True, exist_ok=True)
+    """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
+
+    The scratch folder is the live storage of this process's run and starts empty; what
+    persists is the copy in each checkpoint, which ``loads`` brings back on resume.
+    """
+    shutil.rmtree(scratch_dir, ignore_errors=True)
+    scratch_dir.mkdir(parents=True)
     return ReplayBuffer(
         storage=LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
         sampler=RandomSampler(),

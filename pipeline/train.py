@@ -45,6 +45,25 @@ class Terminated(Exception):
     """SIGTERM, raised in the main thread so that the loop ends like on Ctrl-C."""
 
 
+class StatsMeter:
+    """Means of each update's scalars since the last log; sums stay on the device until read."""
+
+    def __init__(self):
+        self.sums: dict[str, torch.Tensor] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, stats) -> None:
+        for key, value in stats.items():
+            self.sums[key] = self.sums[key] + value if key in self.sums else value.clone()
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def pop_means(self) -> dict[str, float]:
+        means = {k: float(v) / self.counts[k] for k, v in self.sums.items()}
+        self.sums.clear()
+        self.counts.clear()
+        return means
+
+
 @dataclass
 class Progress:
     """The run's counters: saved in every checkpoint, restored on resume."""
@@ -103,15 +122,15 @@ def train(cfg: TrainConfig) -> dict:
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
     wall_before = progress.wall_time_s
     exit_code = 0
+    meter = StatsMeter()
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         for _ in collector:
             new_frames = replay_buffer.write_count - inserted_before - progress.frames
             progress.frames += new_frames
-            stats = None
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                 batch = replay_buffer.sample()
-                stats = learner.update(batch)
+                meter.add(learner.update(batch))
                 if learner.updates % cfg.publish_every == 0:
                     collector.update_policy_weights_(learner.publish(policy))
             progress.updates = learner.updates
@@ -125,9 +144,10 @@ def train(cfg: TrainConfig) -> dict:
                 "updates_per_s": (learner.updates - start_updates) / elapsed,
                 "utd_ratio": limiter.measured(progress.frames, learner.updates),
             }
-            if stats is not None and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
+            if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
                 progress.last_log_frames = progress.frames
-                _log_train(logger, progress.frames, stats, rates, policy_lag(batch, learner.version), len(replay_buffer))
+                lag = policy_lag(batch, learner.version)
+                _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
             if progress.frames - progress.last_eval_frames >= cfg.eval_every:
                 _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
             if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
@@ -189,9 +209,9 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _log_train(logger, frames: int, stats, rates: dict, lag: float, buffer_size: int) -> None:
+def _log_train(logger, frames: int, stats: dict, rates: dict, lag: float, buffer_size: int) -> None:
     for key, value in stats.items():
-        logger.log_scalar(f"train/{key}", float(value), step=frames)
+        logger.log_scalar(f"train/{key}", value, step=frames)
     for key, value in rates.items():
         logger.log_scalar(f"perf/{key}", value, step=frames)
     logger.log_scalar("train/policy_lag", lag, step=frames)

@@ -96,8 +96,24 @@ def assert_differs(a, b) -> None:
     assert any(not torch.equal(a.get(k), b.get(k)) for k in a.keys(True, True))
 
 
+def copy_all(dst, src, names) -> None:
+    for name in names:
+        copy_params(getattr(dst, name), getattr(src, name))
+
+
+TD3_PARAMS = (
+    "actor_network_params",
+    "target_actor_network_params",
+    "qvalue_network_params",
+    "target_qvalue_network_params",
+)
+
+
 def with_updater(loss):
-    """TorchRL warns about target networks without an updater: give every loss one."""
+    """TorchRL warns about target networks without an updater: give every loss one.
+
+    The updater copies online → target when built, so build it before moving any target.
+    """
     SoftUpdate(loss, tau=0.005)
     return loss
 
@@ -172,13 +188,7 @@ def test_td3_matches_torchrl():
     perturb(ours, "actor_network_params")
     perturb(ours, "qvalue_network_params")
     assert ours.qvalue_network_params.batch_size == (2,)
-    for name in (
-        "actor_network_params",
-        "target_actor_network_params",
-        "qvalue_network_params",
-        "target_qvalue_network_params",
-    ):
-        copy_params(getattr(theirs, name), getattr(ours, name))
+    copy_all(theirs, ours, TD3_PARAMS)
 
     batch = make_batch(256, spec=spec)
     out, ref = ours(batch), theirs(batch.clone())
@@ -194,22 +204,23 @@ def test_td3_smoothing_noise_matches_torchrl_in_expectation():
     actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
     kwargs = dict(policy_noise=0.5, noise_clip=0.3)
     ours = with_updater(TD3Loss(actor, q, policy_delay=1, gamma=GAMMA, **kwargs))
-    theirs = trl.TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec, loss_function="l2", **kwargs)
+    theirs = trl.TD3Loss(
+        copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec, loss_function="l2", **kwargs
+    )
     theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
     with_updater(theirs)
     perturb(ours, "actor_network_params", 0.5)
     perturb(ours, "qvalue_network_params", 0.5)
-    for name in ("actor_network_params", "target_actor_network_params", "qvalue_network_params", "target_qvalue_network_params"):
-        copy_params(getattr(theirs, name), getattr(ours, name))
+    copy_all(theirs, ours, TD3_PARAMS)
     batch = make_batch(8192, spec=spec)
     mine = _mean_losses(ours, batch, ("loss_qvalue", "q_target"), seeds=range(3))
     ref = _mean_losses(theirs, batch, ("loss_qvalue", "target_value"), seeds=range(100, 103))
     assert rel_close(mine["loss_qvalue"], ref["loss_qvalue"], rtol=0.005), (mine, ref)
     assert rel_close(mine["q_target"], ref["target_value"], rtol=0.005), (mine, ref)
     # the noise does move the target: without it, y is not the same
-    noiseless = with_updater(TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), policy_delay=1, gamma=GAMMA, policy_noise=0.0))
-    for name in ("actor_network_params", "target_actor_network_params", "qvalue_network_params", "target_qvalue_network_params"):
-        copy_params(getattr(noiseless, name), getattr(ours, name))
+    noiseless = TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), policy_delay=1, gamma=GAMMA, policy_noise=0.0)
+    with_updater(noiseless)
+    copy_all(noiseless, ours, TD3_PARAMS)
     assert not rel_close(noiseless(batch)["q_target"].item(), ref["target_value"], rtol=0.005)
 
 
@@ -234,7 +245,8 @@ def _sac_pair(version: int, spec: Bounded, alpha_init: float, fixed_alpha: bool)
     if version == 2:
         perturb(ours, "qvalue_network_params")
         with torch.no_grad():  # and shift Q⁻ by +1, so that a loss using Q instead of Q⁻ shows
-            out_bias = [v for k, v in ours.target_qvalue_network_params.items(True, True) if v.shape[-1:] == (1,)]
+            target = ours.target_qvalue_network_params
+            out_bias = [v for v in target.values(True, True) if v.shape[-1:] == (1,)]
             assert len(out_bias) == 1
             out_bias[0].add_(1.0)
         copy_params(theirs.target_qvalue_network_params, ours.target_qvalue_network_params)
@@ -284,8 +296,8 @@ def test_sac_v1_matches_torchrl():
     # identical critics, ours is exactly num_qvalue_nets × theirs: the v1 target r + γ(1−d)V⁻(s')
     # draws no action.
     out, ref = ours(batch), theirs(batch.clone())
-    torch.testing.assert_close(out["loss_qvalue"], ours.num_qvalue_nets * ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
     assert ours.num_qvalue_nets == 2
+    torch.testing.assert_close(out["loss_qvalue"], 2 * ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
     keys = ("loss_value", "loss_actor")
     mine = _mean_losses(ours, batch, keys, seeds=range(3))
     ref = _mean_losses(theirs, batch, keys, seeds=range(100, 103))
@@ -303,7 +315,8 @@ def _build(kind: str, spec: Bounded | None = None, **kwargs):
     torch.manual_seed(10)
     if kind in ("sac", "sac_v1"):
         value = make_value(OBS, WIDTH) if kind == "sac_v1" else None
-        loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), value, **kwargs)
+        actor = make_tanh_normal_actor(OBS, spec, WIDTH)
+        loss = SACLoss(actor, make_qvalue(OBS, ACT, WIDTH), value, **kwargs)
     elif kind == "td3":
         loss = TD3Loss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), **kwargs)
     elif kind == "ddpg":
@@ -330,7 +343,12 @@ def _build(kind: str, spec: Bounded | None = None, **kwargs):
         (
             "sac_v1",
             {"fixed_alpha": True, "alpha_init": 0.2},
-            {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}, "loss_alpha": set(), "loss_value": {"value"}},
+            {
+                "loss_qvalue": {"qvalue"},
+                "loss_actor": {"actor"},
+                "loss_alpha": set(),  # α is fixed: no gradient path at all
+                "loss_value": {"value"},
+            },
         ),
         ("td3", {"policy_delay": 2}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
         ("ddpg", {}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
@@ -359,7 +377,9 @@ def test_each_term_reaches_only_its_parameters(kind, kwargs, expected):
 
 def _nonstandard_actor(net: nn.Module, spec: Bounded) -> ProbabilisticActor:
     """A TanhNormal actor whose first module is a TensorDictSequential: not the fast path."""
-    module = TensorDictSequential(TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]))
+    module = TensorDictSequential(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    )
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -481,7 +501,8 @@ def test_torchrl_log_prob_of_a_saturated_action_is_wrong():
     assert (action.abs() == 1).all()  # saturated in float32
     torch.manual_seed(27)
     u = loc + scale * torch.randn_like(loc)
-    exact = (torch.distributions.Normal(loc.double(), 0.5).log_prob(u.double()) + 2 * torch.cosh(u.double()).log()).sum(-1)
+    u = u.double()
+    exact = (torch.distributions.Normal(loc.double(), 0.5).log_prob(u) + 2 * torch.cosh(u).log()).sum(-1)
     torch.testing.assert_close(log_prob.double(), exact, rtol=1e-5, atol=1e-2)
     plain = TanhNormal(loc, scale, low=low, high=high).log_prob(action)
     assert ((plain.double() - exact).abs() > 10).all()
@@ -490,7 +511,9 @@ def test_torchrl_log_prob_of_a_saturated_action_is_wrong():
 def test_slow_actor_path_matches_fast_path_in_expectation():
     torch.manual_seed(28)
     spec = box(asymmetric=True)
-    net = nn.Sequential(mlp(OBS, 2 * ACT, WIDTH), NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
+    net = nn.Sequential(
+        mlp(OBS, 2 * ACT, WIDTH), NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4)
+    )
     fast_actor = ProbabilisticActor(
         TensorDictModule(copy.deepcopy(net), in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
@@ -500,7 +523,8 @@ def test_slow_actor_path_matches_fast_path_in_expectation():
     )
     q = make_qvalue(OBS, ACT, WIDTH)
     fast = with_updater(SACLoss(fast_actor, q, alpha_init=0.5, gamma=GAMMA))
-    slow = with_updater(SACLoss(_nonstandard_actor(copy.deepcopy(net), spec), copy.deepcopy(q), alpha_init=0.5, gamma=GAMMA))
+    slow_actor = _nonstandard_actor(copy.deepcopy(net), spec)
+    slow = with_updater(SACLoss(slow_actor, copy.deepcopy(q), alpha_init=0.5, gamma=GAMMA))
     assert fast._head is not None and slow._head is None
     perturb(fast, "qvalue_network_params")
     copy_params(slow.qvalue_network_params, fast.qvalue_network_params)
@@ -528,20 +552,20 @@ def test_target_entropy_defaults_to_minus_action_dim(dim):
     spec = box(dim)
     loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, dim, WIDTH))
     assert loss.target_entropy.item() == -float(dim)
-    loss = SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, dim, WIDTH), target_entropy=0.5)
+    loss = SACLoss(
+        make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, dim, WIDTH), target_entropy=0.5
+    )
     assert loss.target_entropy.item() == 0.5
 
 
 def _force_scale(loss: SACLoss, raw: float) -> None:
     """Make the policy's pre-softplus scale output the constant ``raw`` (loc 0)."""
-    last = [m for m in loss.actor_network.modules() if isinstance(m, nn.Linear)][-1]
-    key = [k for k in loss.actor_network_params.keys(True, True)]
-    weight_key = [k for k in key if k[-1] == "weight"][-1]
-    bias_key = [k for k in key if k[-1] == "bias"][-1]
-    assert loss.actor_network_params.get(bias_key).shape == last.bias.shape == (2 * ACT,)
+    params = loss.actor_network_params
+    (weight_key,) = [k for k in params.keys(True, True) if params.get(k).shape == (2 * ACT, WIDTH)]
+    (bias_key,) = [k for k in params.keys(True, True) if params.get(k).shape == (2 * ACT,)]
     with torch.no_grad():
-        loss.actor_network_params.get(weight_key).zero_()
-        bias = loss.actor_network_params.get(bias_key)
+        params.get(weight_key).zero_()
+        bias = params.get(bias_key)
         bias[:ACT] = 0.0
         bias[ACT:] = raw
 
@@ -655,9 +679,10 @@ def test_td3_phase_survives_state_dict(delay, calls_before):
         loss(batch)
     resumed = _build("td3", policy_delay=delay)
     resumed.load_state_dict(loss.state_dict())
-    expected = [i for i in range(calls_before + 1, calls_before + 7) if i % delay == 0]
-    got_resumed = [i for i in range(calls_before + 1, calls_before + 7) if "loss_actor" in resumed(batch).keys()]
-    got_original = [i for i in range(calls_before + 1, calls_before + 7) if "loss_actor" in loss(batch).keys()]
+    calls = range(calls_before + 1, calls_before + 7)
+    expected = [i for i in calls if i % delay == 0]
+    got_resumed = [i for i in calls if "loss_actor" in resumed(batch).keys()]
+    got_original = [i for i in calls if "loss_actor" in loss(batch).keys()]
     assert got_resumed == got_original == expected
 
 
@@ -764,7 +789,8 @@ def test_wrong_action_size_raises_batch_error(kind):
 
 
 def _torchrl_q() -> ValueOperator:
-    return ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH]), in_keys=["observation", "action"])
+    net = MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH])
+    return ValueOperator(net, in_keys=["observation", "action"])
 
 
 def _assert_trains(loss, batch, groups: set[str]) -> None:
@@ -785,7 +811,9 @@ def test_torchrl_built_networks_plug_in():
     torch.manual_seed(80)
     spec = box(asymmetric=True)
     policy_module = TensorDictModule(
-        nn.Sequential(MLP(in_features=OBS, out_features=2 * ACT, num_cells=[WIDTH, WIDTH]), NormalParamExtractor()),
+        nn.Sequential(
+            MLP(in_features=OBS, out_features=2 * ACT, num_cells=[WIDTH, WIDTH]), NormalParamExtractor()
+        ),
         in_keys=["observation"],
         out_keys=["loc", "scale"],
     )
@@ -805,7 +833,9 @@ def test_torchrl_built_networks_plug_in():
     _assert_trains(sac_v1, batch, {"actor", "qvalue", "log_alpha", "value"})
 
     det_actor = TensorDictSequential(
-        TensorDictModule(MLP(in_features=OBS, out_features=ACT, num_cells=[WIDTH, WIDTH]), ["observation"], ["param"]),
+        TensorDictModule(
+            MLP(in_features=OBS, out_features=ACT, num_cells=[WIDTH, WIDTH]), ["observation"], ["param"]
+        ),
         TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
     )
     td3 = with_updater(TD3Loss(det_actor, _torchrl_q(), action_spec=spec, policy_delay=1))

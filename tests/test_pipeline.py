@@ -1,0 +1,143 @@
+"""End-to-end: the CLI's bad-input errors, short real trainings, resume, the TorchRL plug-in."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import psutil
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from pipeline.checkpoint import Checkpointer, load_state
+from pipeline.cli import main
+from pipeline.config import compose
+from pipeline.train import train
+
+SUMMARY_KEYS = {
+    "algo", "env", "frames", "updates", "wall_time_s", "env_frames_per_s",
+    "updates_per_s", "utd_ratio", "eval_return_mean", "eval_return_std",
+}
+#: Small networks and short runs: past learning_starts, so updates really run.
+FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200"]
+
+
+def run(tmp_path: Path, *overrides: str, name: str = "run") -> dict:
+    cfg = compose([*FAST, f"run_dir={tmp_path / name}", *overrides])
+    return train(cfg)
+
+
+def children() -> list[str]:
+    """Live child processes, less multiprocessing's resource tracker (it lives as long as we do)."""
+    procs = psutil.Process().children(recursive=True)
+    return [" ".join(p.cmdline()) for p in procs if "resource_tracker" not in " ".join(p.cmdline())]
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("env=NoSuchEnv-v0", "env"),
+        ("env=CartPole-v1", "env"),
+        ("algo=a2c", "algo"),
+        ("algo.lrr=0.1", "algo.lrr"),
+        ("tota_frames=10", "tota_frames"),
+        ("total_frames=0", "total_frames"),
+        ("algo.batch_size=-1", "algo.batch_size"),
+        ("replay.capacity=100", "algo.batch_size"),
+        ("loss=no_such_pkg.mod:Loss", "loss"),
+        ("loss=torch.nn:Linear", "loss"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
+    assert main(["train", override]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert field in err
+    assert not children()
+
+
+def test_bad_input_exit_code_from_the_shell(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "train", "env=NoSuchEnv-v0", f"run_dir={tmp_path}/r"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert "NoSuchEnv-v0" in proc.stderr
+    assert not (tmp_path / "r").exists(), "nothing may start before the input is validated"
+
+
+def test_help_documents_every_required_name(capsys):
+    assert main(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ("algo.", "env", "seed", "total_frames", "collector.workers", "run_dir", "utd_ratio", "loss"):
+        assert name in out
+
+
+def scalars(run_dir: Path) -> set[str]:
+    acc = EventAccumulator(str(run_dir / "tb"))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
+
+
+@pytest.mark.parametrize("algo, sync", [("sac", False), ("td3", True), ("ddpg", False)])
+def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync):
+    summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "total_frames=1200", "eval_every=600")
+    run_dir = Path(summary["run_dir"])
+    assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
+    assert summary["frames"] >= 1200
+    assert summary["updates"] >= 700, "learning must start after init_random_frames"
+    assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
+    assert summary["buffer_size"] == summary["frames"]
+    assert summary["policy_version"] >= 7
+    tags = scalars(run_dir)
+    assert {"train/loss_qvalue", "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
+            "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size"} <= tags
+    if algo == "sac":
+        assert {"train/alpha", "train/entropy", "train/loss_alpha", "train/q_value"} <= tags
+    assert (run_dir / "config.yaml").exists()
+    assert Checkpointer(run_dir / "checkpoints").latest() is not None
+    assert not children()
+
+
+def test_resume_restores_counters_and_buffer(tmp_path):
+    first = run(tmp_path, "total_frames=800", "eval_every=10000", "collector.sync=true")
+    run_dir = Path(first["run_dir"])
+    saved = load_state(Checkpointer(run_dir / "checkpoints").latest())
+    assert saved["progress"]["frames"] == first["frames"] == first["buffer_size"]
+    assert saved["learner"]["updates"] == first["updates"]
+    assert main(["train", f"resume={run_dir}", "total_frames=1200"]) == 0
+    second = json.loads((run_dir / "summary.json").read_text())
+    assert second["frames"] >= 1200
+    assert second["buffer_size"] == second["frames"], "the resumed buffer must hold the old data"
+    assert second["updates"] > first["updates"]
+    assert second["policy_version"] > first["policy_version"]
+
+
+def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
+    summary = run(
+        tmp_path, "loss=torchrl.objectives:SACLoss", "+loss_kwargs.loss_function=l2", "total_frames=1000", "eval_every=10000"
+    )
+    assert summary["loss"] == "torchrl.objectives:SACLoss"
+    assert summary["updates"] >= 500
+    assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
+
+
+def test_eval_command_prints_mean_and_std(tmp_path, capsys):
+    summary = run(tmp_path, "total_frames=600", "eval_every=10000")
+    assert main(["eval", summary["run_dir"], "--episodes", "2"]) == 0
+    assert "±" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+@pytest.mark.parametrize("sync", [False, True])
+def test_return_improves_over_random_policy(tmp_path, algo, sync):
+    """A uniform random policy scores about −1200 on Pendulum-v1."""
+    summary = run(
+        tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "algo.width=128",
+        "total_frames=6000", "init_random_frames=1000", "eval_every=2000", "eval_episodes=5",
+    )
+    assert summary["eval_return_mean"] > -700, summary
