@@ -55,6 +55,12 @@ class ActorCriticLoss(LossModule):
     value_network_params: TensorDictBase
     target_value_network_params: TensorDictBase
 
+    def _init_bounds(self, actor_network: TensorDictModule, action_spec: Bounded | None) -> None:
+        """The action bounds, as buffers so that they follow the loss to its device."""
+        self.action_spec = find_action_spec(actor_network, action_spec)
+        self.register_buffer("action_low", self.action_spec.space.low.clone())
+        self.register_buffer("action_high", self.action_spec.space.high.clone())
+
     def _init_critics(
         self, qvalue_network: TensorDictModule, num_qvalue_nets: int, target: bool = True
     ) -> None:
@@ -93,10 +99,11 @@ class ActorCriticLoss(LossModule):
         stacked = [params.get(k) for k in self._q_param_keys]
         if detach:
             stacked = [p.detach() for p in stacked]
-        if critics is not None:
-            stacked = [p[:critics] for p in stacked]
         args = tuple(action if k == "action" else src.get(k) for k in self._q_in_keys)
-        return self._q_ensemble(stacked, *args)
+        critics = self.num_qvalue_nets if critics is None else critics
+        if critics == 1:  # no ensemble to batch: skip vmap's overhead (DDPG, TD3's actor)
+            return self._q_call([p[0] for p in stacked], *args).unsqueeze(0)
+        return self._q_ensemble([p[:critics] for p in stacked], *args)
 
     def _q_call(self, params: list[Tensor], *args: Tensor) -> Tensor:
         named = dict(zip(self._q_param_names, params))

@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor
 from torchrl.data import Bounded
 
-from losses.common import ActorCriticLoss, find_action_spec, stats
+from losses.common import ActorCriticLoss, stats
 
 
 class TD3Loss(ActorCriticLoss):
@@ -45,10 +45,7 @@ class TD3Loss(ActorCriticLoss):
         self.policy_delay = policy_delay
         self.policy_noise = policy_noise
         self.noise_clip = noise_clip
-        self.action_spec = find_action_spec(actor_network, action_spec)
-        low, high = self.action_spec.space.low, self.action_spec.space.high
-        self.register_buffer("action_low", low.clone())
-        self.register_buffer("action_high", high.clone())
+        self._init_bounds(actor_network, action_spec)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         self._init_critics(qvalue_network, num_qvalue_nets)
         self._calls = 0
@@ -77,7 +74,6 @@ class TD3Loss(ActorCriticLoss):
                 self.target_qvalue_network_params, batch.get("next"), next_action
             ).min(0).values
             q_target = self.td_target(batch, q_next)
-        batch.set('td_error', q_target.detach())
         q = self.q_values(self.qvalue_network_params, batch, batch.get("action"))
         out = TensorDict(loss_qvalue=(q - q_target).pow(2).mean(-1).sum(0), batch_size=[])
         if self._calls % self.policy_delay == 0:

@@ -15,7 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 
-from losses.common import ActorCriticLoss, find_action_spec, stats
+from losses.common import ActorCriticLoss, stats
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -59,8 +59,8 @@ class SACLoss(ActorCriticLoss):
     """SAC (Haarnoja et al. 2018, 2019) as a TorchRL ``LossModule``.
 
     Returns ``loss_qvalue`` (twin soft-Bellman regression), ``loss_actor``
-    (α log π(a|s) − min_i Q_i(s, a), a reparameterized), ``loss_alpha`` (−log α (log π + H₀), a
-    zero tensor when α is fixed) and, for v1, ``loss_value``; plus diagnostics. Each term's gradient
+    (α log π(a|s) − min_i Q_i(s, a), a reparameterized), ``loss_alpha`` (−log α (log π + H₀),
+    without a gradient when α is fixed) and, for v1, ``loss_value``; plus diagnostics. Each term's gradient
     reaches only its own parameters, so the learner may sum them and step once.
 
     v2 (``value_network=None``): y = r + γ(1−d)(min_i Q⁻_i(s', a') − α log π(a'|s')), a' ~ π(·|s').
@@ -85,7 +85,7 @@ class SACLoss(ActorCriticLoss):
         if alpha_init <= 0:
             raise ValueError(f"alpha_init must be > 0, got {alpha_init}")
         self.gamma = gamma
-        self.action_spec = find_action_spec(actor_network, action_spec)
+        self._init_bounds(actor_network, action_spec)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
         self._head = _fast_head(actor_network)
         self.version = 1 if value_network is not None else 2
@@ -117,7 +117,7 @@ class SACLoss(ActorCriticLoss):
         loc, scale = functional_call(
             head.module, params, tuple(td.get(k) for k in head.in_keys), tie_weights=False
         )
-        return tanh_normal_rsample(loc, scale, self.action_spec.space.low, self.action_spec.space.high)
+        return tanh_normal_rsample(loc, scale, self.action_low, self.action_high)
 
     def policy_action(self, td: TensorDictBase) -> Tensor:
         return self.sample(td)[0]

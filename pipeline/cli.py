@@ -11,7 +11,8 @@ from pathlib import Path
 from pipeline.config import ConfigError, compose, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
-       offpolicy eval RUN_DIR [--episodes N]   evaluate a run's latest checkpoint deterministically"""
+       offpolicy eval RUN_DIR [--episodes N]   evaluate a run's latest checkpoint deterministically
+       offpolicy bench [--quick] [--json FILE]   learner updates/s, ours against TorchRL's losses"""
 
 
 def _train_help() -> str:
@@ -38,6 +39,10 @@ def main(argv: list[str] | None = None) -> int:
         return _train(rest)
     if command == "eval":
         return _eval(rest)
+    if command == "bench":
+        from pipeline.bench import main as bench
+
+        return bench(rest)
     return _fail(f"unknown command {command!r}\n{USAGE}")
 
 
