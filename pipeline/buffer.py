@@ -6,6 +6,8 @@ Workers extend it themselves (each one opens the same files); the learner sample
 from __future__ import annotations
 
 import shutil
+
+import torch
 from pathlib import Path
 
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
@@ -25,3 +27,14 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> Rep
         batch_size=batch_size,
         shared=True,
     )
+
+
+def episode_returns(replay_buffer: ReplayBuffer, start: int, count: int) -> list[float]:
+    """Returns of the episodes that ended among the ``count`` frames written from ``start`` on."""
+    if count <= 0:
+        return []
+    capacity = replay_buffer.storage.max_size
+    index = torch.arange(start, start + min(count, capacity)) % capacity
+    frames = replay_buffer.storage[index]
+    done = frames.get(("next", "done")).squeeze(-1)
+    return frames.get(("next", "episode_reward")).squeeze(-1)[done].tolist()

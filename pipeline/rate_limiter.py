@@ -43,13 +43,13 @@ class InsertGate:
 
     The state, [limit, claimed], lives in a small memory-mapped file so that the gate survives
     any pickling into spawned workers; claims take an ``flock``. Installed as the TorchRL
-    collector's ``pre_collect_hook``. ``open()`` releases every waiting worker for shutdown.
+    collector's ``pre_collect_hook``. ``close()`` releases every waiting worker for shutdown.
     """
 
-    def __init__(self, path: Path, frames_per_batch: int, limit: int):
+    def __init__(self, path: Path, frames_per_batch: int, limit: int, claimed: int = 0):
         self.path = Path(path)
         self.frames_per_batch = frames_per_batch
-        np.array([limit, 0], dtype=np.int64).tofile(self.path)
+        np.array([limit, claimed], dtype=np.int64).tofile(self.path)
         self._state = None
 
     def __getstate__(self) -> dict:
@@ -65,6 +65,9 @@ class InsertGate:
         state = self.state
         with open(self.path, "rb") as lock:
             while True:
+                if state[0] < 0:  # closing: let the worker reach the stop message first
+                    time.sleep(0.5)
+                    return
                 fcntl.flock(lock, fcntl.LOCK_EX)
                 try:
                     if state[1] + self.frames_per_batch <= state[0]:
@@ -77,8 +80,10 @@ class InsertGate:
     def set_limit(self, limit: int) -> None:
         self.state[0] = limit
 
-    def open(self) -> None:
-        self.state[0] = np.iinfo(np.int64).max // 2
+    def close(self) -> None:
+        """Release the waiting workers for shutdown. A batch a worker then collects is dropped by
+        TorchRL, since the stop message is already in its pipe: nothing lands past the stop."""
+        self.state[0] = -1
 
     @property
     def claimed(self) -> int:

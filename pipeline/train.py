@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from collectors.envs import EnvInfo, inspect_env, make_env
 from collectors.factory import make_collector
-from pipeline.buffer import make_replay_buffer
+from pipeline.buffer import episode_returns, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
 from pipeline.config import TrainConfig
@@ -104,7 +104,8 @@ def train(cfg: TrainConfig) -> dict:
     logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
 
     workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
-    gate = InsertGate(run_dir / "insert_gate", fpb, limiter.frames_consumed(learner.updates) + 2 * workers * fpb)
+    ahead = limiter.frames_consumed(learner.updates) + 2 * workers * fpb
+    gate = InsertGate(run_dir / "insert_gate", fpb, limit=min(ahead, cfg.total_frames), claimed=progress.frames)
     collector = make_collector(
         cfg.env,
         policy,
@@ -123,10 +124,12 @@ def train(cfg: TrainConfig) -> dict:
     wall_before = progress.wall_time_s
     exit_code = 0
     meter = StatsMeter()
+    train_returns: list[float] = []
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         for _ in collector:
             new_frames = replay_buffer.write_count - inserted_before - progress.frames
+            train_returns += episode_returns(replay_buffer, replay_buffer.write_count - new_frames, new_frames)
             progress.frames += new_frames
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                 batch = replay_buffer.sample()
@@ -134,10 +137,13 @@ def train(cfg: TrainConfig) -> dict:
                 if learner.updates % cfg.publish_every == 0:
                     collector.update_policy_weights_(learner.publish(policy))
             progress.updates = learner.updates
-            # One to two batches per worker ahead; claims a worker dropped (TorchRL skips a rollout
-            # when a message arrives mid-collection) are handed back so the gate never deadlocks.
-            lost = max(0, gate.claimed - inserted_before - progress.frames - workers * fpb)
-            gate.set_limit(limiter.frames_consumed(learner.updates) + 2 * workers * fpb + lost)
+            # One to two batches per worker ahead. A worker has at most one batch claimed and not
+            # yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a message
+            # arrives mid-collection) and are handed back, so the gate never deadlocks.
+            inserted = replay_buffer.write_count - inserted_before
+            lost = max(0, gate.claimed - inserted - workers * fpb)
+            ahead = limiter.frames_consumed(learner.updates) + 2 * workers * fpb
+            gate.set_limit(min(ahead, cfg.total_frames) + lost)
             elapsed = time.monotonic() - start
             rates = {
                 "env_frames_per_s": (progress.frames - start_frames) / elapsed,
@@ -148,6 +154,9 @@ def train(cfg: TrainConfig) -> dict:
                 progress.last_log_frames = progress.frames
                 lag = policy_lag(batch, learner.version)
                 _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
+                if train_returns:
+                    logger.log_scalar("train/episode_return", sum(train_returns) / len(train_returns), step=progress.frames)
+                    train_returns.clear()
             if progress.frames - progress.last_eval_frames >= cfg.eval_every:
                 _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
             if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
@@ -168,7 +177,7 @@ def train(cfg: TrainConfig) -> dict:
     finally:
         signal.signal(signal.SIGTERM, previous_term)
         bar.close()
-        gate.open()
+        gate.close()
         collector.shutdown()
     # Batches in flight at the stop were inserted too: the buffer is the truth.
     progress.frames = replay_buffer.write_count - inserted_before

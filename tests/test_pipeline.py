@@ -87,14 +87,15 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync)
     summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "total_frames=1200", "eval_every=600")
     run_dir = Path(summary["run_dir"])
     assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
-    assert summary["frames"] >= 1200
+    assert summary["frames"] == 1200, "the gate stops the workers at total_frames"
     assert summary["updates"] >= 700, "learning must start after init_random_frames"
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["buffer_size"] == summary["frames"]
     assert summary["policy_version"] >= 7
     tags = scalars(run_dir)
     assert {"train/loss_qvalue", "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
-            "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size"} <= tags
+            "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size",
+            "train/episode_return"} <= tags
     if algo == "sac":
         assert {"train/alpha", "train/entropy", "train/loss_alpha", "train/q_value"} <= tags
     assert (run_dir / "config.yaml").exists()
@@ -123,6 +124,17 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert summary["loss"] == "torchrl.objectives:SACLoss"
     assert summary["updates"] >= 500
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
+
+
+def test_readme_custom_loss_example_trains(tmp_path, monkeypatch):
+    """The README's worked example, taken from the README itself."""
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    source = readme.split("# my_losses.py\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "my_losses.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    summary = run(tmp_path, "loss=my_losses:HuberSAC", "total_frames=800", "eval_every=10000")
+    assert summary["updates"] >= 300
+    assert {"train/loss_actor", "train/loss_qvalue"} <= scalars(Path(summary["run_dir"]))
 
 
 def test_eval_command_prints_mean_and_std(tmp_path, capsys):
