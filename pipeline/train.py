@@ -126,6 +126,8 @@ def train(cfg: TrainConfig) -> dict:
     meter = StatsMeter()
     train_returns: list[float] = []
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
+    # Explicit, since a process started in the background by a shell inherits SIGINT ignored.
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         for _ in collector:
             new_frames = replay_buffer.write_count - inserted_before - progress.frames
@@ -176,6 +178,7 @@ def train(cfg: TrainConfig) -> dict:
         exit_code = 143
     finally:
         signal.signal(signal.SIGTERM, previous_term)
+        signal.signal(signal.SIGINT, previous_int)
         bar.close()
         gate.close()
         collector.shutdown()
@@ -186,6 +189,7 @@ def train(cfg: TrainConfig) -> dict:
         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
     final = _checkpoint(checkpointer, learner, replay_buffer, progress)
     eval_env.close()
+    (run_dir / "insert_gate").unlink()
     summary = {
         "algo": cfg.algo.name,
         "env": cfg.env,
