@@ -122,6 +122,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--quick", action="store_true", help="eager only, batch 256, fewer rounds")
     parser.add_argument("--json", help="write the results to this JSON file")
     parser.add_argument("--algos", default="sac,td3,ddpg")
+    parser.add_argument("--batch-sizes", default=None, help="comma-separated (default 256,1024; --quick 256)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     args = parser.parse_args(argv)
     if args.threads:
@@ -130,6 +131,8 @@ def main(argv: list[str]) -> int:
     compiled = [False] if args.quick else [False, True]
     configs = [(a, impl, c) for a in args.algos.split(",") for impl in ("ours", "torchrl") for c in compiled]
     batch_sizes = [256] if args.quick else [256, 1024]
+    if args.batch_sizes:
+        batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
     results = []
     for device in devices:
         results += bench_learners(configs, batch_sizes, device, rounds=3 if args.quick else 5)
