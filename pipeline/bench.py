@@ -51,6 +51,8 @@ def synthetic_batch(batch_size: int, device: torch.device) -> TensorDict:
     )
 
 
+#: "torchrl-sota" is TorchRL's loss stepped as TorchRL's sota-implementations step it (Adam
+#: without ``fused``); "torchrl" is TorchRL's loss through our learner (fused Adam), loss against loss.
 LOSSES = {
     ("sac", "ours"): SACLoss,
     ("sac", "torchrl"): trl.SACLoss,
@@ -58,6 +60,9 @@ LOSSES = {
     ("td3", "torchrl"): trl.TD3Loss,
     ("ddpg", "ours"): DDPGLoss,
     ("ddpg", "torchrl"): trl.DDPGLoss,
+    ("sac", "torchrl-sota"): trl.SACLoss,
+    ("td3", "torchrl-sota"): trl.TD3Loss,
+    ("ddpg", "torchrl-sota"): trl.DDPGLoss,
 }
 
 
@@ -65,12 +70,12 @@ def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.devic
     spec = Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
     make_actor = make_tanh_normal_actor if algo == "sac" else make_deterministic_actor
     kwargs = {"gamma": 0.99, "action_spec": spec}
-    if impl == "torchrl":
+    if impl.startswith("torchrl"):
         kwargs["loss_function"] = "l2"  # the papers' MSE, as ours
     loss = build_loss(
         LOSSES[algo, impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width), **kwargs
     )
-    return Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled)
+    return Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, fused=impl != "torchrl-sota")
 
 
 def bench_learners(
@@ -108,12 +113,20 @@ def _sync(device: torch.device) -> None:
 
 
 def markdown(results: list[LearnerResult]) -> str:
-    rows = ["| algo | impl | compiled | batch | device | updates/s | vs TorchRL eager |", "|---|---|---|---|---|---|---|"]
-    base = {(r.algo, r.batch_size, r.device): r.updates_per_s for r in results if r.impl == "torchrl" and not r.compiled}
+    rows = [
+        "| algo | impl | compiled | batch | device | updates/s | vs torchrl eager | vs torchrl-sota |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def ratio(r: LearnerResult, impl: str) -> str:
+        ref = [b.updates_per_s for b in results if (b.algo, b.batch_size, b.device, b.impl, b.compiled) == (r.algo, r.batch_size, r.device, impl, False)]
+        return f"{r.updates_per_s / ref[0]:.2f}×" if ref else "–"
+
     for r in results:
-        ref = base.get((r.algo, r.batch_size, r.device))
-        ratio = f"{r.updates_per_s / ref:.2f}×" if ref else "–"
-        rows.append(f"| {r.algo} | {r.impl} | {r.compiled} | {r.batch_size} | {r.device} | {r.updates_per_s:.1f} | {ratio} |")
+        rows.append(
+            f"| {r.algo} | {r.impl} | {r.compiled} | {r.batch_size} | {r.device} | {r.updates_per_s:.1f} "
+            f"| {ratio(r, 'torchrl')} | {ratio(r, 'torchrl-sota')} |"
+        )
     return "\n".join(rows)
 
 
@@ -129,7 +142,8 @@ def main(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     compiled = [False] if args.quick else [False, True]
-    configs = [(a, impl, c) for a in args.algos.split(",") for impl in ("ours", "torchrl") for c in compiled]
+    impls = ("ours", "torchrl", "torchrl-sota")
+    configs = [(a, impl, c) for a in args.algos.split(",") for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
     batch_sizes = [256] if args.quick else [256, 1024]
     if args.batch_sizes:
         batch_sizes = [int(b) for b in args.batch_sizes.split(",")]

@@ -57,12 +57,13 @@ class Learner:
         tau: float,
         device: torch.device,
         compile: bool = False,
+        fused: bool = True,
     ):
         self.loss = loss.to(device)
         self.device = device
         self.target_updater = SoftUpdate(loss, tau=tau)
         params = [p for p in loss.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(params, lr=lr, fused=True)
+        self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
         self.forward = torch.compile(loss) if compile else loss
         self.updates = 0
         self.version = 0
