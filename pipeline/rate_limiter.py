@@ -30,9 +30,10 @@ class SamplesPerInsert:
             return 0
         return max(0, math.floor(self.ratio * (frames - self.min_frames)) - updates)
 
-    def frames_consumed(self, updates: int) -> int:
-        """Frames that ``updates`` updates stand for: the point the workers may run ahead of."""
-        return self.min_frames + math.ceil(updates / self.ratio)
+    def insert_limit(self, updates: int, tolerance: int, total_frames: int) -> int:
+        """Frames the workers may have inserted: those ``updates`` stand for, plus ``tolerance``,
+        never past ``total_frames``."""
+        return min(self.min_frames + math.ceil(updates / self.ratio) + tolerance, total_frames)
 
     def measured(self, frames: int, updates: int) -> float:
         return updates / max(1, frames - self.min_frames)

@@ -104,8 +104,9 @@ def train(cfg: TrainConfig) -> dict:
     logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
 
     workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
-    ahead = limiter.frames_consumed(learner.updates) + 2 * workers * fpb
-    gate = InsertGate(run_dir / "insert_gate", fpb, limit=min(ahead, cfg.total_frames), claimed=progress.frames)
+    tolerance = 2 * workers * fpb
+    limit = limiter.insert_limit(learner.updates, tolerance, cfg.total_frames)
+    gate = InsertGate(run_dir / "insert_gate", fpb, limit=limit, claimed=progress.frames)
     collector = make_collector(
         cfg.env,
         policy,
@@ -123,6 +124,7 @@ def train(cfg: TrainConfig) -> dict:
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
     wall_before = progress.wall_time_s
     exit_code = 0
+    rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "utd_ratio": 0.0}
     meter = StatsMeter()
     train_returns: list[float] = []
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -144,8 +146,7 @@ def train(cfg: TrainConfig) -> dict:
             # arrives mid-collection) and are handed back, so the gate never deadlocks.
             inserted = replay_buffer.write_count - inserted_before
             lost = max(0, gate.claimed - inserted - workers * fpb)
-            ahead = limiter.frames_consumed(learner.updates) + 2 * workers * fpb
-            gate.set_limit(min(ahead, cfg.total_frames) + lost)
+            gate.set_limit(limiter.insert_limit(learner.updates, tolerance, cfg.total_frames) + lost)
             elapsed = time.monotonic() - start
             rates = {
                 "env_frames_per_s": (progress.frames - start_frames) / elapsed,
