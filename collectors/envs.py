@@ -7,7 +7,7 @@ from functools import partial
 
 import gymnasium as gym
 from torchrl.data import Bounded
-from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, InitTracker, RewardSum, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
 
 class EnvError(ValueError):
@@ -25,13 +25,21 @@ class EnvInfo:
 
 
 def make_env(env_id: str, num_envs: int = 1) -> EnvBase:
-    """One TorchRL env; ``num_envs`` > 1 steps a gymnasium vector env of that size inside it.
+    """One TorchRL env; ``num_envs`` > 1 steps a gymnasium sync vector env of that size inside it.
 
     MuJoCo observations are float64: ``DoubleToFloat`` casts them for the float32 networks.
     ``InitTracker`` marks episode starts, where Ornstein-Uhlenbeck noise resets; ``RewardSum``
     carries the running return, so the learner reads training returns off the buffer.
     """
-    env = GymEnv(env_id, num_envs=num_envs) if num_envs > 1 else GymEnv(env_id)
+    if num_envs > 1:
+        # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
+        # subprocess per env inside each worker.
+        vec = gym.vector.SyncVectorEnv(
+            [partial(gym.make, env_id)] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+        env = GymWrapper(vec)
+    else:
+        env = GymEnv(env_id)
     return TransformedEnv(env, Compose(DoubleToFloat(), InitTracker(), RewardSum()))
 
 

@@ -44,3 +44,15 @@ def make_collector(
     )
     collector.set_seed(seed)
     return collector
+
+
+def shutdown_collector(collector) -> None:
+    """Stop the workers, then the weight-sync schemes.
+
+    TorchRL 0.14.1's ``shutdown()`` leaves its schemes to ``__del__``, whose ``Queue.put`` starts
+    a feeder thread from inside garbage collection: that deadlocked a process here (py-spy:
+    ``WeightSyncScheme.__del__`` → ``SharedMemWeightSyncScheme.shutdown`` → ``Thread.start``).
+    """
+    collector.shutdown()
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        scheme.shutdown()

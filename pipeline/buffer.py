@@ -13,6 +13,13 @@ from pathlib import Path
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+class FrameReplayBuffer(ReplayBuffer):
+    """Stores single frames: a worker with batched envs hands its rollout over as [envs, time]."""
+
+    def extend(self, data, *args, **kwargs):
+        return super().extend(data.reshape(-1) if data.ndim > 1 else data, *args, **kwargs)
+
+
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> ReplayBuffer:
     """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
 
@@ -21,7 +28,7 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> Rep
     """
     shutil.rmtree(scratch_dir, ignore_errors=True)
     scratch_dir.mkdir(parents=True)
-    return ReplayBuffer(
+    return FrameReplayBuffer(
         storage=LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
         sampler=RandomSampler(),
         batch_size=batch_size,

@@ -29,7 +29,7 @@ from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
 from collectors.envs import EnvInfo, inspect_env, make_env
-from collectors.factory import make_collector
+from collectors.factory import make_collector, shutdown_collector
 from pipeline.buffer import episode_returns, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
@@ -182,7 +182,7 @@ def train(cfg: TrainConfig) -> dict:
         signal.signal(signal.SIGINT, previous_int)
         bar.close()
         gate.close()
-        collector.shutdown()
+        shutdown_collector(collector)
     # Batches in flight at the stop were inserted too: the buffer is the truth.
     progress.frames = replay_buffer.write_count - inserted_before
     progress.wall_time_s = wall_before + time.monotonic() - start

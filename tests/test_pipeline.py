@@ -86,9 +86,12 @@ def scalars(run_dir: Path) -> set[str]:
     return set(acc.Tags()["scalars"])
 
 
-@pytest.mark.parametrize("algo, sync", [("sac", False), ("td3", True), ("ddpg", False)])
-def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync):
-    summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "total_frames=1200", "eval_every=600")
+@pytest.mark.parametrize(
+    "algo, sync, extra",
+    [("sac", False, []), ("td3", True, []), ("ddpg", False, ["algo.ou_noise=true", "collector.envs_per_worker=2"])],
+)
+def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, extra):
+    summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "total_frames=1200", "eval_every=600", *extra)
     run_dir = Path(summary["run_dir"])
     assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
     assert summary["frames"] == 1200, "the gate stops the workers at total_frames"
@@ -193,5 +196,5 @@ def test_signal_stops_with_checkpoint_and_no_children(tmp_path, sig, group, code
 
 def test_sac_learns_pendulum_quickly(tmp_path):
     """The default suite's learning check: a uniform random policy scores about −1200."""
-    summary = run(tmp_path, "algo.width=128", "total_frames=4000", "init_random_frames=1000", "eval_every=4000", "eval_episodes=5")
-    assert summary["eval_return_mean"] > -1000, summary
+    summary = run(tmp_path, "algo.width=128", "total_frames=6000", "init_random_frames=1000", "eval_every=6000", "eval_episodes=5")
+    assert summary["eval_return_mean"] > -900, summary
