@@ -24,10 +24,12 @@ def make_collector(
 ):
     """``workers`` spawned processes, each stepping ``envs_per_worker`` batched envs.
 
-    Iterating the collector yields once per inserted batch (every worker's, when ``sync``) and
-    each worker waits for the next iteration before it collects again: the learner's loop is the
-    only thing that lets collection advance. ``policy`` must be a copy of the trained actor; its
-    weights move only through ``update_policy_weights_``.
+    Iterating the collector yields once per batch handed to the loop (every worker's, when
+    ``sync``). That alone does not bound collection: an async worker whose queue slot is taken
+    collects and inserts again on every queue timeout, so ``pre_collect_hook`` (the rate
+    limiter's gate, run in the worker before each batch) is what holds the workers back.
+    ``policy`` must be a copy of the trained actor; its weights move only through
+    ``update_policy_weights_``.
     """
     collector = Collector(
         env_factory(env_id, envs_per_worker),

@@ -5,8 +5,10 @@
         for each update the limiter admits:  learner.update(sample)  [publish every N]
         log / evaluate / checkpoint when due
 
-Collectors cannot run ahead: a worker collects its next batch only after the loop has taken
-its last one, so the tolerance of the update-to-data ratio is one batch per worker.
+        raise the workers' insert gate to what the updates have consumed, plus a tolerance
+
+Collectors cannot run ahead: each worker claims its next batch from the gate, which allows at
+most two batches per worker beyond the ratio and nothing past ``total_frames``.
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import math
 import random
 import signal
 import time
