@@ -1,13 +1,18 @@
-"""Environment factories: TorchRL ``GymEnv`` (a gymnasium vector env when batched), float32."""
+"""Environment factories: TorchRL ``GymWrapper`` around gymnasium envs (a vector env when batched)."""
 
 from __future__ import annotations
 
+import importlib
+import os
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 import gymnasium as gym
 from torchrl.data import Bounded
-from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, GymWrapper, InitTracker, RewardSum, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
+
+from collectors.guard import EnvGuard, die_with_parent
 
 
 class EnvError(ValueError):
@@ -24,34 +29,61 @@ class EnvInfo:
     max_episode_steps: int | None
 
 
-def make_env(env_id: str, num_envs: int = 1) -> EnvBase:
+@dataclass(frozen=True)
+class WorkerSpec:
+    """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy."""
+
+    worker: int
+    fault_dir: Path
+    non_finite: str = "stop"
+    parent_pid: int = 0
+
+
+def make_env(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None) -> EnvBase:
     """One TorchRL env; ``num_envs`` > 1 steps a gymnasium sync vector env of that size inside it.
 
     MuJoCo observations are float64: ``DoubleToFloat`` casts them for the float32 networks.
     ``InitTracker`` marks episode starts, where Ornstein-Uhlenbeck noise resets; ``RewardSum``
-    carries the running return, so the learner reads training returns off the buffer.
+    carries the running return, so the learner reads training returns off the buffer. In a
+    worker, each gymnasium env is wrapped in an ``EnvGuard``.
     """
+    if worker is not None and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
+        die_with_parent(worker.parent_pid)
+    makers = [partial(_make_gym, env_id, worker, index) for index in range(num_envs)]
     if num_envs > 1:
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
         # subprocess per env inside each worker.
-        vec = gym.vector.SyncVectorEnv(
-            [partial(gym.make, env_id)] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED
-        )
-        env = GymWrapper(vec)
+        env = GymWrapper(gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED))
     else:
-        env = GymEnv(env_id)
+        env = GymWrapper(makers[0]())
     return TransformedEnv(env, Compose(DoubleToFloat(), InitTracker(), RewardSum()))
 
 
-def env_factory(env_id: str, num_envs: int = 1):
+def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:
+    env = gym.make(env_id)
+    if worker is None:
+        return env
+    return EnvGuard(env, worker.worker, index, worker.fault_dir, worker.non_finite)
+
+
+def env_factory(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None):
     """A picklable constructor for the worker processes."""
-    return partial(make_env, env_id, num_envs)
+    return partial(make_env, env_id, num_envs, worker)
 
 
 def inspect_env(env_id: str) -> EnvInfo:
-    """Check that ``env_id`` exists and has a flat Box observation and a Box action space."""
+    """Check that ``env_id`` exists and has a flat Box observation and a Box action space.
+
+    ``package.module:EnvName-v0`` imports the module that registers the env first, as
+    ``gymnasium.make`` does.
+    """
+    module, _, name = env_id.rpartition(":")
     try:
-        spec = gym.spec(env_id)
+        if module:
+            importlib.import_module(module)
+        spec = gym.spec(name)
+    except ImportError as err:
+        raise EnvError(f"env: cannot import {module!r} for {env_id!r} ({err})") from None
     except gym.error.Error as err:
         raise EnvError(f"env: unknown gymnasium id {env_id!r} ({str(err).splitlines()[0]})") from None
     probe = gym.make(env_id)

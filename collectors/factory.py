@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 
-from collectors.envs import env_factory
+from collectors.envs import WorkerSpec, env_factory
+from collectors.supervisor import BoundedWeightSync
 
 
 def make_collector(
@@ -20,6 +24,9 @@ def make_collector(
     sync: bool,
     init_random_frames: int,
     seed: int,
+    fault_dir: Path,
+    non_finite: str = "stop",
+    timeout: float = 5.0,
     pre_collect_hook=None,
 ):
     """``workers`` spawned processes, each stepping ``envs_per_worker`` batched envs.
@@ -29,10 +36,15 @@ def make_collector(
     collects and inserts again on every queue timeout, so ``pre_collect_hook`` (the rate
     limiter's gate, run in the worker before each batch) is what holds the workers back.
     ``policy`` must be a copy of the trained actor; its weights move only through
-    ``update_policy_weights_``.
+    ``update_policy_weights_``, a shared-memory copy whose acknowledgments wait ``timeout`` s at
+    most. Each worker's envs report faults into ``fault_dir``.
     """
+    env_fns = [
+        env_factory(env_id, envs_per_worker, WorkerSpec(worker, fault_dir, non_finite, os.getpid()))
+        for worker in range(workers)
+    ]
     collector = Collector(
-        env_factory(env_id, envs_per_worker),
+        env_fns,
         policy,
         num_collectors=workers,
         sync=sync,
@@ -43,18 +55,19 @@ def make_collector(
         replay_buffer=replay_buffer,
         device="cpu",
         pre_collect_hook=pre_collect_hook,
+        weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
     )
     collector.set_seed(seed)
     return collector
 
 
-def shutdown_collector(collector) -> None:
+def shutdown_collector(collector, timeout: float = 10.0) -> None:
     """Stop the workers, then the weight-sync schemes.
 
     TorchRL 0.14.1's ``shutdown()`` leaves its schemes to ``__del__``, whose ``Queue.put`` starts
     a feeder thread from inside garbage collection: that deadlocked a process here (py-spy:
     ``WeightSyncScheme.__del__`` → ``SharedMemWeightSyncScheme.shutdown`` → ``Thread.start``).
     """
-    collector.shutdown()
+    collector.shutdown(timeout=timeout)
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
         scheme.shutdown()

@@ -5,19 +5,102 @@ Workers extend it themselves (each one opens the same files); the learner sample
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import shutil
-
-import torch
+import time
 from pathlib import Path
 
+import torch
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+#: The keys whose non-finite values keep a transition out of the buffer.
+CHECKED_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
+
+
+class WriteLockLost(RuntimeError):
+    """The buffer's write lock is held by a process that died holding it."""
+
+
+class OwnedLock:
+    """A process-shared lock that knows its holder, so a waiter never waits on a dead one.
+
+    TorchRL's shared buffer guards every extend and sample with a plain ``multiprocessing.Lock``:
+    a worker SIGKILLed mid-extend holds it forever, and the learner's next ``sample()`` hangs.
+    Here a waiter polls, and raises ``WriteLockLost`` once the holder's pid is dead (or after
+    ``timeout`` when the holder is unknown); the learner then restarts the workers with a new lock.
+    """
+
+    def __init__(self, timeout: float = 60.0):
+        self._lock = multiprocessing.Lock()
+        self._owner = multiprocessing.Value("i", 0, lock=False)
+        self.timeout = timeout
+
+    def __enter__(self):
+        deadline = time.monotonic() + self.timeout
+        while not self._lock.acquire(timeout=0.2):
+            owner = self._owner.value
+            if (owner and not _alive(owner)) or time.monotonic() > deadline:
+                raise WriteLockLost(f"replay buffer write lock held by pid {owner or 'unknown'}, which is gone")
+        self._owner.value = os.getpid()
+        return self
+
+    def __exit__(self, *exc):
+        self._owner.value = 0
+        self._lock.release()
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs; a zombie (a dead worker not yet joined) counts as dead."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: signal 0 only tells whether the pid exists
+        try:
+            os.kill(pid, 0)
+            return True
+        except ProcessLookupError:
+            return False
+
+
 class FrameReplayBuffer(ReplayBuffer):
-    """Stores single frames: a worker with batched envs hands its rollout over as [envs, time]."""
+    """Stores single frames: a worker with batched envs hands its rollout over as [envs, time].
+
+    Transitions with a non-finite observation, action or reward never enter: they are dropped
+    and counted (``collector.non_finite=drop``; under the default, a worker stops first).
+    """
+
+    def __init__(self, *args, **kwargs):
+        self.dropped = multiprocessing.Value("q", 0)
+        super().__init__(*args, **kwargs)
+
+    @property
+    def frames_seen(self) -> int:
+        """Frames the workers handed over: those written plus those dropped."""
+        return self.write_count + self.dropped.value
+
+    def share(self, shared: bool = True):
+        super().share(shared)
+        if shared:
+            self._write_lock = OwnedLock()
+        return self
 
     def extend(self, data, *args, **kwargs):
-        return super().extend(data.reshape(-1) if data.ndim > 1 else data, *args, **kwargs)
+        data = data.reshape(-1) if data.ndim > 1 else data
+        finite = torch.ones(data.shape, dtype=torch.bool)
+        for key in CHECKED_KEYS:
+            if key in data.keys(include_nested=True):
+                finite &= torch.isfinite(data.get(key)).reshape(data.shape[0], -1).all(-1)
+        if not finite.all():
+            with self.dropped.get_lock():
+                self.dropped.value += int((~finite).sum())
+            data = data[finite]
+            if not data.numel():
+                return torch.zeros(0, dtype=torch.long)
+        return super().extend(data, *args, **kwargs)
 
 
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> ReplayBuffer:

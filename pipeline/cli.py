@@ -65,6 +65,8 @@ def _train(overrides: list[str]) -> int:
     summary = train(cfg)
     print(json.dumps({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
     print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
+    if summary["error"]:
+        print(f"offpolicy: error: {summary['error']}", file=sys.stderr)
     return summary["exit_code"]
 
 

@@ -16,6 +16,8 @@ from typing import Any, Optional
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from collectors.guard import NON_FINITE_MODES
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ALGOS = ("sac", "td3", "ddpg", "sac_v1")
 
@@ -57,6 +59,9 @@ class CollectorConfig:
     sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
     frames_per_batch: int = doc("frames each worker collects between two learner turns", 200)
     backend: str = doc("process (TorchRL multiprocess collectors)", "process")
+    non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
+    max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
+    timeout_s: float = doc("seconds a weight push waits for a worker before it counts as failed", 5.0)
 
 
 @dataclass
@@ -174,6 +179,7 @@ def validate(c: TrainConfig) -> None:
         "algo.lr": a.lr,
         "algo.alpha_init": a.alpha_init,
         "utd_ratio": c.utd_ratio,
+        "collector.timeout_s": c.collector.timeout_s,
     }
     for name, value in positive.items():
         if not value > 0:
@@ -182,6 +188,12 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
     if not 0 < a.tau <= 1:
         raise ConfigError(f"algo.tau: must be in (0, 1], got {a.tau}")
+    if c.collector.non_finite not in NON_FINITE_MODES:
+        raise ConfigError(
+            f"collector.non_finite: {c.collector.non_finite!r}; accepted: {', '.join(NON_FINITE_MODES)}"
+        )
+    if c.collector.max_worker_restarts < 0:
+        raise ConfigError(f"collector.max_worker_restarts: must be >= 0, got {c.collector.max_worker_restarts}")
     if c.init_random_frames < 0:
         raise ConfigError(f"init_random_frames: must be >= 0, got {c.init_random_frames}")
     if a.batch_size > c.replay.capacity:

@@ -81,6 +81,10 @@ class InsertGate:
     def set_limit(self, limit: int) -> None:
         self.state[0] = limit
 
+    def rebase(self, inserted: int) -> None:
+        """Forget the claims of workers that are gone: fresh workers start from what is in."""
+        self.state[1] = inserted
+
     def close(self) -> None:
         """Release the waiting workers for shutdown. A batch a worker then collects is dropped by
         TorchRL, since the stop message is already in its pipe: nothing lands past the stop."""

@@ -17,6 +17,7 @@ import copy
 import json
 import logging
 import random
+import shutil
 import signal
 import time
 from dataclasses import asdict, dataclass
@@ -31,7 +32,8 @@ from tqdm import tqdm
 
 from collectors.envs import EnvInfo, inspect_env, make_env
 from collectors.factory import make_collector, shutdown_collector
-from pipeline.buffer import episode_returns, make_replay_buffer
+from collectors.supervisor import WorkerFailure, check_workers, push_weights, supervised
+from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
 from pipeline.config import TrainConfig
@@ -108,23 +110,34 @@ def train(cfg: TrainConfig) -> dict:
     tolerance = 2 * workers * fpb
     limit = limiter.insert_limit(learner.updates, tolerance, cfg.total_frames)
     gate = InsertGate(run_dir / "insert_gate", fpb, limit=limit, claimed=progress.frames)
-    collector = make_collector(
-        cfg.env,
-        policy,
-        replay_buffer,
-        workers=cfg.collector.workers,
-        envs_per_worker=cfg.collector.envs_per_worker,
-        frames_per_batch=cfg.collector.frames_per_batch,
-        sync=cfg.collector.sync,
-        init_random_frames=max(0, cfg.init_random_frames - progress.frames),
-        seed=cfg.seed + progress.frames,
-        pre_collect_hook=gate,
-    )
-    inserted_before = replay_buffer.write_count - progress.frames
+    fault_dir = run_dir / "faults"
+    shutil.rmtree(fault_dir, ignore_errors=True)
+    fault_dir.mkdir()
+
+    def start_collector():
+        return make_collector(
+            cfg.env,
+            policy,
+            replay_buffer,
+            workers=workers,
+            envs_per_worker=cfg.collector.envs_per_worker,
+            frames_per_batch=fpb,
+            sync=cfg.collector.sync,
+            init_random_frames=max(0, cfg.init_random_frames - progress.frames),
+            seed=cfg.seed + progress.frames,
+            fault_dir=fault_dir,
+            non_finite=cfg.collector.non_finite,
+            timeout=cfg.collector.timeout_s,
+            pre_collect_hook=gate,
+        )
+
+    collector = start_collector()
+    inserted_before = replay_buffer.frames_seen - progress.frames
+    written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
     wall_before = progress.wall_time_s
-    exit_code = 0
+    exit_code, error, restarts, failures = 0, "", 0, []
     rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "utd_ratio": 0.0}
     meter = StatsMeter()
     train_returns: list[float] = []
@@ -132,48 +145,69 @@ def train(cfg: TrainConfig) -> dict:
     # Explicit, since a process started in the background by a shell inherits SIGINT ignored.
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        for _ in collector:
-            new_frames = replay_buffer.write_count - inserted_before - progress.frames
-            train_returns += episode_returns(replay_buffer, replay_buffer.write_count - new_frames, new_frames)
-            progress.frames += new_frames
-            for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                batch = replay_buffer.sample()
-                meter.add(learner.update(batch))
-                if learner.updates % cfg.publish_every == 0:
-                    collector.update_policy_weights_(learner.publish(policy))
-            progress.updates = learner.updates
-            # One to two batches per worker ahead. A worker has at most one batch claimed and not
-            # yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a message
-            # arrives mid-collection) and are handed back, so the gate never deadlocks.
-            inserted = replay_buffer.write_count - inserted_before
-            lost = max(0, gate.claimed - inserted - workers * fpb)
-            gate.set_limit(limiter.insert_limit(learner.updates, tolerance, cfg.total_frames) + lost)
-            elapsed = time.monotonic() - start
-            rates = {
-                "env_frames_per_s": (progress.frames - start_frames) / elapsed,
-                "updates_per_s": (learner.updates - start_updates) / elapsed,
-                "utd_ratio": limiter.measured(progress.frames, learner.updates),
-            }
-            if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
-                progress.last_log_frames = progress.frames
-                lag = policy_lag(batch, learner.version)
-                _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
-                if train_returns:
-                    logger.log_scalar("train/episode_return", sum(train_returns) / len(train_returns), step=progress.frames)
-                    train_returns.clear()
-            if progress.frames - progress.last_eval_frames >= cfg.eval_every:
-                _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
-            if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
-                progress.wall_time_s = wall_before + time.monotonic() - start
-                _checkpoint(checkpointer, learner, replay_buffer, progress)
-            bar.update(new_frames)
-            bar.set_postfix(
-                fps=f"{rates['env_frames_per_s']:.0f}",
-                ups=f"{rates['updates_per_s']:.0f}",
-                eval=f"{progress.eval_return_mean:.1f}",
-            )
-            if progress.frames >= cfg.total_frames:
-                break
+        while progress.frames < cfg.total_frames:
+            try:
+                for _ in supervised(collector, fault_dir):
+                    new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
+                    train_returns += episode_returns(replay_buffer, written, replay_buffer.write_count - written)
+                    written = replay_buffer.write_count
+                    progress.frames += new_frames
+                    for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                        batch = _sample(replay_buffer, collector, fault_dir)
+                        meter.add(learner.update(batch))
+                        if learner.updates % cfg.publish_every == 0:
+                            push_weights(collector, learner.publish(policy), fault_dir)
+                        check_workers(collector, fault_dir)
+                    progress.updates = learner.updates
+                    # One to two batches per worker ahead. A worker has at most one batch claimed and
+                    # not yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a
+                    # message arrives mid-collection) and are handed back, so the gate never deadlocks.
+                    inserted = replay_buffer.frames_seen - inserted_before
+                    lost = max(0, gate.claimed - inserted - workers * fpb)
+                    gate.set_limit(limiter.insert_limit(learner.updates, tolerance, cfg.total_frames) + lost)
+                    elapsed = time.monotonic() - start
+                    rates = {
+                        "env_frames_per_s": (progress.frames - start_frames) / elapsed,
+                        "updates_per_s": (learner.updates - start_updates) / elapsed,
+                        "utd_ratio": limiter.measured(progress.frames, learner.updates),
+                    }
+                    if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
+                        progress.last_log_frames = progress.frames
+                        lag = policy_lag(batch, learner.version)
+                        _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
+                        logger.log_scalar("train/worker_restarts", restarts, step=progress.frames)
+                        if train_returns:
+                            logger.log_scalar(
+                                "train/episode_return", sum(train_returns) / len(train_returns), step=progress.frames
+                            )
+                            train_returns.clear()
+                    if progress.frames - progress.last_eval_frames >= cfg.eval_every:
+                        _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
+                    if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
+                        progress.wall_time_s = wall_before + time.monotonic() - start
+                        _checkpoint(checkpointer, learner, replay_buffer, progress)
+                    bar.update(new_frames)
+                    bar.set_postfix(
+                        fps=f"{rates['env_frames_per_s']:.0f}",
+                        ups=f"{rates['updates_per_s']:.0f}",
+                        eval=f"{progress.eval_return_mean:.1f}",
+                    )
+                    if progress.frames >= cfg.total_frames:
+                        break
+            except WorkerFailure as failure:
+                failures.append({**failure.record(), "frames": progress.frames})
+                trace = failure.fault["traceback"] if failure.fault else ""
+                log.error("%s (run at %d frames)%s", failure, progress.frames, f"\n{trace}" if trace else "")
+                if failure.fatal or restarts == cfg.collector.max_worker_restarts:
+                    why = "" if failure.fatal else f" (after {restarts} restarts, collector.max_worker_restarts)"
+                    exit_code, error = 1, f"{failure}{why}"
+                    break
+                learner.publish(policy)
+                limit = limiter.insert_limit(learner.updates, tolerance, cfg.total_frames)
+                collector = _restart(collector, start_collector, replay_buffer, gate, limit, inserted_before)
+                restarts += 1
+                log.warning("restarted the workers (%d of %d allowed) with policy version %d",
+                            restarts, cfg.collector.max_worker_restarts, learner.version)
     except KeyboardInterrupt:
         exit_code = 130
     except Terminated:
@@ -185,7 +219,7 @@ def train(cfg: TrainConfig) -> dict:
         gate.close()
         shutdown_collector(collector)
     # Batches in flight at the stop were inserted too: the buffer is the truth.
-    progress.frames = replay_buffer.write_count - inserted_before
+    progress.frames = replay_buffer.frames_seen - inserted_before
     progress.wall_time_s = wall_before + time.monotonic() - start
     if exit_code == 0 and progress.last_eval_frames != progress.frames:
         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
@@ -204,7 +238,11 @@ def train(cfg: TrainConfig) -> dict:
         "eval_return_std": progress.eval_return_std,
         "policy_version": learner.version,
         "buffer_size": len(replay_buffer),
+        "worker_restarts": restarts,
+        "worker_failures": failures,
+        "dropped_non_finite": replay_buffer.dropped.value,
         "exit_code": exit_code,
+        "error": error,
         "run_dir": str(run_dir),
         "checkpoint": str(final),
     }
@@ -212,6 +250,29 @@ def train(cfg: TrainConfig) -> dict:
     logger.experiment.flush()
     logger.experiment.close()
     return summary
+
+
+def _sample(replay_buffer, collector, fault_dir: Path):
+    """A batch; a write lock left behind by a dead worker is that worker's failure."""
+    try:
+        return replay_buffer.sample()
+    except WriteLockLost:
+        check_workers(collector, fault_dir)
+        raise
+
+
+def _restart(collector, start_collector, replay_buffer, gate: InsertGate, limit: int, inserted_before: int):
+    """Stop what is left of the workers, then start fresh ones (``policy`` holds the current weights).
+
+    The buffer's data stay; its write lock is new (a killed worker may hold the old one), and
+    the gate forgets the claims of the workers that are gone.
+    """
+    gate.close()
+    shutdown_collector(collector)
+    replay_buffer.share(True)
+    gate.rebase(replay_buffer.frames_seen - inserted_before)
+    gate.set_limit(limit)
+    return start_collector()
 
 
 def _raise_terminated(signum, frame):

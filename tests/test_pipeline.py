@@ -3,41 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-import psutil
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pipeline.checkpoint import Checkpointer, load_state
 from pipeline.cli import main
-from pipeline.config import compose
-from pipeline.train import train
-
-SUMMARY_KEYS = {
-    "algo", "env", "frames", "updates", "wall_time_s", "env_frames_per_s",
-    "updates_per_s", "utd_ratio", "eval_return_mean", "eval_return_std",
-}
-#: Small networks and short runs: past learning_starts, so updates really run.
-FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200"]
-
-
-def run(tmp_path: Path, *overrides: str, name: str = "run") -> dict:
-    cfg = compose([*FAST, f"run_dir={tmp_path / name}", *overrides])
-    return train(cfg)
-
-
-def children() -> list[str]:
-    """Live child processes, less multiprocessing's resource tracker (it lives as long as we do)."""
-    procs = psutil.Process().children(recursive=True)
-    return [" ".join(p.cmdline()) for p in procs if "resource_tracker" not in " ".join(p.cmdline())]
-
+from helpers import SUMMARY_KEYS, children, run
 
 @pytest.mark.parametrize(
     "override, field",
@@ -160,38 +135,6 @@ def test_return_improves_over_random_policy(tmp_path, algo, sync):
         "total_frames=8000", "init_random_frames=1000", "eval_every=4000", "eval_episodes=5",
     )
     assert summary["eval_return_mean"] > -800, summary
-
-
-def claimed_frames(run_dir: Path) -> int:
-    """Frames the workers have claimed from the rate limiter's gate (its state file)."""
-    gate = run_dir / "insert_gate"
-    return int(np.fromfile(gate, dtype=np.int64)[1]) if gate.exists() and gate.stat().st_size == 16 else 0
-
-
-@pytest.mark.parametrize("sig, group, code", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130), (signal.SIGINT, False, 130)])
-def test_signal_stops_with_checkpoint_and_no_children(tmp_path, sig, group, code):
-    run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline", "train", *FAST, "total_frames=100000", f"run_dir={run_dir}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
-    )
-    try:
-        deadline = time.monotonic() + 120
-        while claimed_frames(run_dir) < 1200 and time.monotonic() < deadline:
-            time.sleep(0.5)  # past init_random_frames=400: workers up, updates running
-        assert claimed_frames(run_dir) >= 1200, "the run did not get going"
-        descendants = psutil.Process(proc.pid).children(recursive=True)
-        start = time.monotonic()
-        os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
-        assert proc.wait(timeout=30) == code, proc.stderr.read().decode()[-2000:]
-        assert time.monotonic() - start < 10
-        gone, alive = psutil.wait_procs(descendants, timeout=5)
-        assert not alive, alive
-        assert Checkpointer(run_dir / "checkpoints").latest() is not None
-        assert json.loads((run_dir / "summary.json").read_text())["exit_code"] == code
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def test_sac_learns_pendulum_quickly(tmp_path):

@@ -4,3 +4,6 @@ envs_per_worker: 1     # >1 batches a gymnasium vector env inside one worker
 sync: false
 frames_per_batch: 200  # per worker, between two learner turns (the rate limiter's tolerance)
 backend: process
+non_finite: stop       # or drop: NaN/inf transitions are dropped and counted
+max_worker_restarts: 3 # failures survived by restarting the workers with the current weights
+timeout_s: 5.0         # a weight push waits this long for each worker's acknowledgment

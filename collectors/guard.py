@@ -1,0 +1,125 @@
+"""What a worker checks around every ``env.step``, and how it reports a fault to the learner.
+
+TorchRL 0.14.1 stores NaN rewards and wrong action shapes silently, and a worker that raises
+only prints its traceback to stderr. ``EnvGuard`` wraps each gymnasium env in a worker: it
+rejects a bad action before ``env.step``, stops on (or truncates at) a non-finite observation
+or reward, and writes any fault as JSON into the run's fault folder, where the learner reads
+which worker failed, how and where.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import traceback
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+NON_FINITE_MODES = ("stop", "drop")
+
+
+class ActionError(ValueError):
+    """A policy produced an action the env must not receive (wrong shape, NaN, out of bounds)."""
+
+
+class NonFiniteError(ValueError):
+    """An env produced a non-finite observation or reward."""
+
+
+#: Faults that a restart would only repeat: the run stops instead.
+FATAL = (ActionError.__name__, NonFiniteError.__name__)
+
+
+class EnvGuard(gym.Wrapper):
+    """Checks one env of one worker; ``non_finite='drop'`` ends the episode at a non-finite step
+    (the replay buffer then drops that transition) instead of stopping the run."""
+
+    def __init__(self, env: gym.Env, worker: int, index: int = 0, fault_dir: Path | None = None, non_finite: str = "stop"):
+        super().__init__(env)
+        self.worker, self.index, self.steps = worker, index, 0
+        self.fault_dir = fault_dir
+        self.non_finite = non_finite
+        space = env.action_space
+        # float32 policies round the bounds: a relative slack of 1e-5 is not an out-of-bounds action.
+        slack = 1e-5 * np.maximum(1.0, np.abs(space.high - space.low))
+        self.low, self.high = space.low - slack, space.high + slack
+
+    @property
+    def where(self) -> str:
+        return f"worker {self.worker}, env {self.index}, step {self.steps}"
+
+    def reset(self, **kwargs):
+        obs, info = self._call(self.env.reset, **kwargs)
+        if not np.isfinite(obs).all():
+            self._fail(NonFiniteError(f"non-finite observation {obs} at reset from {self.where}"))
+        return obs, info
+
+    def step(self, action):
+        action = np.asarray(action)
+        if action.shape != self.action_space.shape:
+            self._fail(ActionError(f"action of shape {action.shape} from {self.where}; the env takes {self.action_space.shape}"))
+        if not np.isfinite(action).all():
+            self._fail(ActionError(f"non-finite action {action} from {self.where}"))
+        if (action < self.low).any() or (action > self.high).any():
+            self._fail(
+                ActionError(
+                    f"action {action} outside the bounds [{self.action_space.low}, {self.action_space.high}] from {self.where}"
+                )
+            )
+        obs, reward, terminated, truncated, info = self._call(self.env.step, action)
+        self.steps += 1
+        for key, value in (("observation", obs), ("reward", reward)):
+            if not np.isfinite(value).all():
+                if self.non_finite == "stop":
+                    self._fail(
+                        NonFiniteError(
+                            f"non-finite {key} {value} from {self.where} "
+                            f"(collector.non_finite=drop drops and counts such transitions instead)"
+                        )
+                    )
+                truncated = True  # the buffer drops this transition; the next one starts afresh
+        return obs, reward, terminated, truncated, info
+
+    def _call(self, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as err:
+            self._report(err, traceback.format_exc())
+            raise
+
+    def _fail(self, err: Exception):
+        self._report(err, "".join(traceback.format_stack()[:-1]))
+        raise err
+
+    def _report(self, err: Exception, trace: str) -> None:
+        if self.fault_dir is None:
+            return
+        fault = {"worker": self.worker, "type": type(err).__name__, "message": str(err), "traceback": trace}
+        path = Path(self.fault_dir) / f"worker-{self.worker}-{os.getpid()}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(fault))
+        os.replace(tmp, path)
+
+
+def read_faults(fault_dir: Path, worker: int) -> list[dict]:
+    """The faults a worker reported (one per crashed process), oldest first, removed once read."""
+    faults = []
+    for path in sorted(Path(fault_dir).glob(f"worker-{worker}-*.json"), key=os.path.getmtime):
+        faults.append(json.loads(path.read_text()))
+        path.unlink()
+    return faults
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Ask Linux to SIGKILL this worker when the learner process dies, even by SIGKILL."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the workers notice the closed pipe instead
+        return
+    if os.getppid() != parent_pid:  # the learner died before the request took effect
+        os._exit(1)

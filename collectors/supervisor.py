@@ -1,0 +1,115 @@
+"""Telling which worker failed and why; bounded waits on the workers.
+
+TorchRL 0.14.1, measured here: a dead worker makes the collector's iterator raise a bare
+``RuntimeError`` (and terminate the healthy workers), and ``update_policy_weights_`` to a dead
+worker waits for its acknowledgment forever. The learner turns both into a ``WorkerFailure``
+that names the worker and its original exception, then restarts the collector.
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import time
+from pathlib import Path
+
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from collectors.guard import FATAL, read_faults
+
+
+class WorkerFailure(RuntimeError):
+    """A worker died, hung, or reported a fault. ``fault`` is its report, when it wrote one."""
+
+    def __init__(self, worker: int, reason: str, fault: dict | None = None):
+        self.worker, self.reason, self.fault = worker, reason, fault
+        self.detected_at = time.time()
+        detail = f": {fault['type']}: {fault['message']}" if fault else ""
+        super().__init__(f"worker {worker} {reason}{detail}")
+
+    def record(self) -> dict:
+        """What summary.json keeps of it: who, how, and when it was seen."""
+        fault = self.fault or {}
+        return {"worker": self.worker, "reason": self.reason, "type": fault.get("type"),
+                "message": fault.get("message"), "detected_at": self.detected_at}
+
+    @property
+    def fatal(self) -> bool:
+        """Bad data or a bad action repeats after a restart: such a fault stops the run."""
+        return self.fault is not None and self.fault["type"] in FATAL
+
+
+def describe_exit(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "stopped answering"
+    if exitcode < 0:
+        return f"was killed by {signal.Signals(-exitcode).name}"
+    return f"exited with code {exitcode}"
+
+
+def find_failure(collector, fault_dir: Path) -> WorkerFailure | None:
+    """The first worker that is dead, with its fault report; None if all are alive.
+
+    TorchRL closes the healthy workers it terminates after a failure, so a closed process
+    is not the culprit.
+    """
+    for worker, proc in enumerate(getattr(collector, "procs", [])):
+        if proc._closed or proc.exitcode is None:
+            continue
+        faults = read_faults(fault_dir, worker)
+        return WorkerFailure(worker, describe_exit(proc.exitcode), faults[-1] if faults else None)
+    return None
+
+
+def supervised(collector, fault_dir: Path):
+    """Iterate ``collector``, raising a ``WorkerFailure`` in place of TorchRL's bare error."""
+    batches = iter(collector)
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except RuntimeError as err:
+            failure = find_failure(collector, fault_dir)
+            if failure is None:
+                raise
+            raise failure from err
+        yield batch
+
+
+def check_workers(collector, fault_dir: Path) -> None:
+    """Raise a ``WorkerFailure`` if a worker is dead: called after every update, so a failure is
+    seen at once even while the learner is busy (a ``waitpid`` per worker, microseconds)."""
+    failure = find_failure(collector, fault_dir)
+    if failure is not None:
+        raise failure
+
+
+def push_weights(collector, weights, fault_dir: Path) -> None:
+    """``update_policy_weights_``, never to a dead worker and never waiting past the timeout."""
+    check_workers(collector, fault_dir)
+    try:
+        collector.update_policy_weights_(weights)
+    except WorkerFailure as hung:  # a worker that died meanwhile is named as such
+        raise find_failure(collector, fault_dir) or hung from None
+
+
+class BoundedWeightSync(SharedMemWeightSyncScheme):
+    """TorchRL's shared-memory weight push (an in-place copy, then a notice to each worker),
+    whose wait for the workers' acknowledgments gives up after ``timeout`` seconds."""
+
+    def __init__(self, timeout: float):
+        super().__init__(strategy="tensordict", sync=True)
+        self.timeout = timeout
+
+    def _wait_for_ack(self, worker_ids=None, timeout=None) -> None:
+        if worker_ids is None:
+            worker_ids = list(self._ack_queues)
+        elif isinstance(worker_ids, int):
+            worker_ids = [worker_ids]
+        deadline = time.monotonic() + self.timeout
+        for worker in worker_ids:
+            try:
+                self._ack_queues[worker].get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise WorkerFailure(worker, f"did not acknowledge a weight push within {self.timeout:g} s") from None

@@ -1,0 +1,51 @@
+"""Gymnasium envs that fail on a schedule, for the reliability tests.
+
+Use them as ``env=fault_envs:<Id>``: the workers import this module, which registers them. The
+schedule comes from the environment (inherited by the workers): ``FAULT_STEP``, the step of
+each env instance that fails; ``FAULT_ONCE``, a file whose creation lets only the first env
+that reaches the step fail, in whichever worker.
+"""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+
+class FaultyPendulum(PendulumEnv):
+    """Pendulum that raises, or returns a NaN reward or observation, at ``FAULT_STEP``."""
+
+    def __init__(self, fault: str = "raise", **kwargs):
+        super().__init__(**kwargs)
+        self.fault = fault
+        self.at_step = int(os.environ.get("FAULT_STEP", "300"))
+        self.steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.steps += 1
+        if self.steps % self.at_step == 0 and self._my_turn():
+            if self.fault == "raise":
+                raise RuntimeError(f"scheduled fault at step {self.steps}")
+            if self.fault == "nan_reward":
+                reward = float("nan")
+            if self.fault == "nan_observation":
+                obs = obs * float("nan")
+        return obs, reward, terminated, truncated, info
+
+    @staticmethod
+    def _my_turn() -> bool:
+        once = os.environ.get("FAULT_ONCE")
+        if not once:
+            return True
+        try:
+            os.close(os.open(once, os.O_CREAT | os.O_EXCL))
+            return True
+        except FileExistsError:
+            return False
+
+
+for fault, name in (("raise", "RaisingPendulum"), ("nan_reward", "NaNRewardPendulum"), ("nan_observation", "NaNObsPendulum")):
+    gym.register(f"{name}-v0", entry_point=FaultyPendulum, max_episode_steps=200, kwargs={"fault": fault})

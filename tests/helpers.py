@@ -1,0 +1,56 @@
+"""Shared by the end-to-end tests: short trainings, the processes they leave, the gate's count."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from pipeline.config import compose
+from pipeline.train import train
+
+TESTS = Path(__file__).resolve().parent
+SUMMARY_KEYS = {
+    "algo", "env", "frames", "updates", "wall_time_s", "env_frames_per_s",
+    "updates_per_s", "utd_ratio", "eval_return_mean", "eval_return_std",
+}
+#: Small networks and short runs: past learning_starts, so updates really run.
+FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200"]
+
+
+def run(tmp_path: Path, *overrides: str, name: str = "run") -> dict:
+    cfg = compose([*FAST, f"run_dir={tmp_path / name}", *overrides])
+    return train(cfg)
+
+
+def children() -> list[str]:
+    """Live child processes, less multiprocessing's resource tracker (it lives as long as we do)."""
+    procs = psutil.Process().children(recursive=True)
+    return [" ".join(p.cmdline()) for p in procs if "resource_tracker" not in " ".join(p.cmdline())]
+
+
+def claimed_frames(run_dir: Path) -> int:
+    """Frames the workers have claimed from the rate limiter's gate (its state file)."""
+    gate = run_dir / "insert_gate"
+    return int(np.fromfile(gate, dtype=np.int64)[1]) if gate.exists() and gate.stat().st_size == 16 else 0
+
+
+def launch(run_dir: Path, *overrides: str, env: dict | None = None) -> subprocess.Popen:
+    """``python -m pipeline train`` in its own session (so a test can signal its group)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "train", *FAST, f"run_dir={run_dir}", *overrides],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        env={**os.environ, "PYTHONPATH": str(TESTS), **(env or {})},
+    )
+
+
+def workers_of(proc: subprocess.Popen) -> list[psutil.Process]:
+    return [p for p in psutil.Process(proc.pid).children(recursive=True) if "resource_tracker" not in " ".join(p.cmdline())]
+
+
+def shm_entries() -> set[str]:
+    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()

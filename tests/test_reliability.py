@@ -1,0 +1,140 @@
+"""Faults on a fixed schedule: a worker that raises or is killed, signals, a kill mid-checkpoint,
+NaN from an env, bad actions, a lock left by a dead worker. Each run has a hard timeout."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import random
+import re
+import signal
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import psutil
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from collectors.guard import ActionError, EnvGuard, NonFiniteError
+from helpers import children, claimed_frames, launch, run, shm_entries, workers_of
+from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
+from pipeline.checkpoint import Checkpointer, load_state
+
+SHORT = ["total_frames=2400", "eval_every=100000"]
+
+
+def summary_of(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def buffer_sizes(run_dir: Path) -> list[float]:
+    acc = EventAccumulator(str(run_dir / "tb")).Reload()
+    return [e.value for e in acc.Scalars("train/buffer_size")]
+
+
+def test_env_raising_in_one_worker_is_restarted_and_the_run_finishes(tmp_path, monkeypatch):
+    monkeypatch.setenv("FAULT_STEP", "300")
+    monkeypatch.setenv("FAULT_ONCE", str(tmp_path / "fault-fired"))
+    summary = run(tmp_path, "env=fault_envs:RaisingPendulum-v0", *SHORT)
+    assert summary["exit_code"] == 0 and summary["frames"] == 2400 == summary["buffer_size"]
+    assert summary["worker_restarts"] == 1
+    [failure] = summary["worker_failures"]
+    assert (failure["type"], failure["message"]) == ("RuntimeError", "scheduled fault at step 300")
+    sizes = buffer_sizes(tmp_path / "run")
+    assert sizes == sorted(sizes) and len(sizes) > 3, sizes
+    assert not children()
+
+
+def test_repeated_failures_stop_after_max_worker_restarts_with_a_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setenv("FAULT_STEP", "250")  # every env instance, every time: restarts cannot help
+    summary = run(tmp_path, "env=fault_envs:RaisingPendulum-v0", "collector.max_worker_restarts=1", *SHORT)
+    assert summary["exit_code"] == 1
+    assert summary["worker_restarts"] == 1 and len(summary["worker_failures"]) == 2
+    assert "max_worker_restarts" in summary["error"] and "RuntimeError" in summary["error"]
+    assert Checkpointer(tmp_path / "run" / "checkpoints").latest() is not None
+    assert not children()
+
+
+@pytest.mark.parametrize("env_id, key", [("NaNRewardPendulum-v0", "reward"), ("NaNObsPendulum-v0", "observation")])
+def test_non_finite_env_output_stops_the_run_naming_key_worker_and_step(tmp_path, monkeypatch, env_id, key):
+    monkeypatch.setenv("FAULT_STEP", "150")
+    summary = run(tmp_path, f"env=fault_envs:{env_id}", *SHORT)
+    assert summary["exit_code"] == 1 and summary["worker_restarts"] == 0
+    error = summary["error"]
+    assert f"NonFiniteError: non-finite {key}" in error and "step 150" in error and "worker " in error, error
+    assert not children()
+
+
+def test_non_finite_drop_mode_drops_and_counts_and_the_buffer_stays_finite(tmp_path, monkeypatch):
+    monkeypatch.setenv("FAULT_STEP", "50")
+    summary = run(tmp_path, "env=fault_envs:NaNObsPendulum-v0", "collector.non_finite=drop", *SHORT)
+    assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
+    assert summary["dropped_non_finite"] >= 2400 // 50 - 2 * 2, summary  # all but those in flight at the stop
+    rb = make_replay_buffer(1_000_000, 256, tmp_path / "scan")  # the run's capacity
+    rb.loads(Path(summary["checkpoint"]) / "buffer")
+    data = rb.storage[: len(rb)]
+    assert len(rb) == summary["buffer_size"] > 0
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        assert torch.isfinite(data.get(key)).all(), key
+
+
+def _guarded(**kwargs) -> EnvGuard:
+    env = EnvGuard(gym.make("Pendulum-v1"), worker=1, index=0, **kwargs)
+    env.reset(seed=0)
+    return env
+
+
+@pytest.mark.parametrize(
+    "action, words",
+    [(np.zeros(2, np.float32), "shape (2,)"), (np.array([np.nan], np.float32), "non-finite action"),
+     (np.array([2.5], np.float32), "outside the bounds")],
+)
+def test_bad_action_is_rejected_before_env_step(action, words, tmp_path):
+    env = _guarded(fault_dir=tmp_path)
+    before = env.unwrapped.state.copy()
+    with pytest.raises(ActionError, match=re.escape(words)) as err:
+        env.step(action)
+    assert "worker 1" in str(err.value)
+    assert (env.unwrapped.state == before).all(), "the env must not have been stepped"
+    [report] = [json.loads(p.read_text()) for p in tmp_path.glob("worker-1-*.json")]
+    assert report["type"] == "ActionError" and words in report["message"]
+
+
+def test_float32_rounding_at_the_bound_is_not_out_of_bounds():
+    env = _guarded()
+    env.step(np.array([np.float32(2.0) + np.float32(1e-6)], np.float32))
+
+
+@pytest.mark.parametrize("mode", ["stop", "drop"])
+def test_guard_on_a_non_finite_step(mode):
+    env = _guarded(non_finite=mode)
+    env.unwrapped.state = np.array([np.nan, 0.0])
+    if mode == "stop":
+        with pytest.raises(NonFiniteError, match=r"non-finite observation .* worker 1, env 0, step 1"):
+            env.step(np.zeros(1, np.float32))
+    else:
+        *_, truncated, _ = env.step(np.zeros(1, np.float32))
+        assert truncated, "drop mode ends the episode so that the next frame starts afresh"
+
+
+def _hold_and_die(lock: OwnedLock) -> None:
+    lock.__enter__()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
+    """TorchRL's shared buffer takes a plain lock in extend and sample: a worker killed
+    mid-extend would hang the learner's next sample forever."""
+    lock = OwnedLock(timeout=30)
+    holder = multiprocessing.get_context("spawn").Process(target=_hold_and_die, args=(lock,))
+    holder.start()
+    holder.join(30)
+    start = time.monotonic()
+    with pytest.raises(WriteLockLost, match=str(holder.pid)):
+        with lock:
+            pass
+    assert time.monotonic() - start < 2
