@@ -20,7 +20,11 @@ CHECKED_KEYS = ("observation", "action", ("next", "observation"), ("next", "rewa
 
 
 class WriteLockLost(RuntimeError):
-    """The buffer's write lock is held by a process that died holding it."""
+    """The buffer's write lock is held by a process that died (or hangs) holding it."""
+
+    def __init__(self, message: str, pid: int):
+        super().__init__(message)
+        self.pid = pid
 
 
 class OwnedLock:
@@ -29,20 +33,25 @@ class OwnedLock:
     TorchRL's shared buffer guards every extend and sample with a plain ``multiprocessing.Lock``:
     a worker SIGKILLed mid-extend holds it forever, and the learner's next ``sample()`` hangs.
     Here a waiter polls, and raises ``WriteLockLost`` once the holder's pid is dead (or after
-    ``timeout`` when the holder is unknown); the learner then restarts the workers with a new lock.
+    ``timeout``, when the holder hangs); the learner then restarts the workers with a new lock.
     """
 
-    def __init__(self, timeout: float = 60.0):
+    def __init__(self, timeout: float):
         self._lock = multiprocessing.Lock()
         self._owner = multiprocessing.Value("i", 0, lock=False)
         self.timeout = timeout
+        self.learner_pid = os.getpid()  # it holds the lock through a checkpoint: never a hang
 
     def __enter__(self):
         deadline = time.monotonic() + self.timeout
         while not self._lock.acquire(timeout=0.2):
             owner = self._owner.value
-            if (owner and not _alive(owner)) or time.monotonic() > deadline:
-                raise WriteLockLost(f"replay buffer write lock held by pid {owner or 'unknown'}, which is gone")
+            if owner and not _alive(owner):
+                raise WriteLockLost(f"the replay buffer's write lock is held by pid {owner}, which is gone", owner)
+            if owner != self.learner_pid and time.monotonic() > deadline:
+                raise WriteLockLost(
+                    f"the replay buffer's write lock has been held by pid {owner or '?'} for over {self.timeout:g} s", owner
+                )
         self._owner.value = os.getpid()
         return self
 
@@ -73,9 +82,15 @@ class FrameReplayBuffer(ReplayBuffer):
     and counted (``collector.non_finite=drop``; under the default, a worker stops first).
     """
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, lock_timeout: float = 5.0, **kwargs):
         self.dropped = multiprocessing.Value("q", 0)
+        self.lock_timeout = lock_timeout
         super().__init__(*args, **kwargs)
+
+    @property
+    def write_lock(self) -> OwnedLock:
+        """Held, no worker can write: what a consistent checkpoint needs."""
+        return self._write_lock
 
     @property
     def frames_seen(self) -> int:
@@ -85,7 +100,7 @@ class FrameReplayBuffer(ReplayBuffer):
     def share(self, shared: bool = True):
         super().share(shared)
         if shared:
-            self._write_lock = OwnedLock()
+            self._write_lock = OwnedLock(self.lock_timeout)
         return self
 
     def extend(self, data, *args, **kwargs):
@@ -103,8 +118,11 @@ class FrameReplayBuffer(ReplayBuffer):
         return super().extend(data, *args, **kwargs)
 
 
-def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> ReplayBuffer:
+def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0) -> ReplayBuffer:
     """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
+
+    A write (an extend of one batch) takes milliseconds: a lock held past ``lock_timeout`` s
+    means a hung worker.
 
     The scratch folder is the live storage of this process's run and starts empty; what
     persists is the copy in each checkpoint, which ``loads`` brings back on resume.
@@ -116,6 +134,7 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path) -> Rep
         sampler=RandomSampler(),
         batch_size=batch_size,
         shared=True,
+        lock_timeout=lock_timeout,
     )
 
 

@@ -93,3 +93,8 @@ class InsertGate:
     @property
     def claimed(self) -> int:
         return int(self.state[1])
+
+    @staticmethod
+    def read_claimed(path: Path) -> int:
+        state = np.fromfile(path, dtype=np.int64)
+        return int(state[1]) if state.size == 2 else 0

@@ -21,6 +21,7 @@ import shutil
 import signal
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from datetime import datetime
 from pathlib import Path
 
@@ -95,11 +96,15 @@ def train(cfg: TrainConfig) -> dict:
 
     learner = make_learner(cfg, make_loss(cfg, info))
     policy = make_worker_policy(cfg, info, learner)
-    replay_buffer = make_replay_buffer(cfg.replay.capacity, cfg.algo.batch_size, run_dir / "buffer")
+    replay_buffer = make_replay_buffer(
+        cfg.replay.capacity, cfg.algo.batch_size, run_dir / "buffer", lock_timeout=cfg.collector.timeout_s
+    )
     checkpointer = Checkpointer(run_dir / "checkpoints")
     progress = Progress()
+    lost_on_resume = 0
     if cfg.resume:
         progress = _restore(checkpointer, learner, replay_buffer, policy)
+        lost_on_resume = _frames_lost(run_dir / "insert_gate", progress.frames)
     limiter = SamplesPerInsert(cfg.utd_ratio, max(cfg.init_random_frames, cfg.algo.batch_size))
     eval_actor = copy.deepcopy(policy.module[0])
     eval_env = make_env(cfg.env)
@@ -153,7 +158,7 @@ def train(cfg: TrainConfig) -> dict:
                     written = replay_buffer.write_count
                     progress.frames += new_frames
                     for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                        batch = _sample(replay_buffer, collector, fault_dir)
+                        batch = _on_buffer(replay_buffer.sample, collector, fault_dir)
                         meter.add(learner.update(batch))
                         if learner.updates % cfg.publish_every == 0:
                             push_weights(collector, learner.publish(policy), fault_dir)
@@ -185,8 +190,12 @@ def train(cfg: TrainConfig) -> dict:
                         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
                     if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
                         progress.wall_time_s = wall_before + time.monotonic() - start
-                        _checkpoint(checkpointer, learner, replay_buffer, progress)
-                    bar.update(new_frames)
+                        _on_buffer(
+                            partial(_checkpoint, checkpointer, learner, replay_buffer, progress, inserted_before),
+                            collector,
+                            fault_dir,
+                        )
+                    bar.update(progress.frames - bar.n)
                     bar.set_postfix(
                         fps=f"{rates['env_frames_per_s']:.0f}",
                         ups=f"{rates['updates_per_s']:.0f}",
@@ -223,7 +232,11 @@ def train(cfg: TrainConfig) -> dict:
     progress.wall_time_s = wall_before + time.monotonic() - start
     if exit_code == 0 and progress.last_eval_frames != progress.frames:
         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
-    final = _checkpoint(checkpointer, learner, replay_buffer, progress)
+    try:
+        final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
+    except WriteLockLost:  # a worker stopped mid-write left the lock held; all workers are gone now
+        replay_buffer.share(True)
+        final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
     eval_env.close()
     (run_dir / "insert_gate").unlink()
     summary = {
@@ -238,6 +251,7 @@ def train(cfg: TrainConfig) -> dict:
         "eval_return_std": progress.eval_return_std,
         "policy_version": learner.version,
         "buffer_size": len(replay_buffer),
+        "frames_lost_on_resume": lost_on_resume,
         "worker_restarts": restarts,
         "worker_failures": failures,
         "dropped_non_finite": replay_buffer.dropped.value,
@@ -252,13 +266,14 @@ def train(cfg: TrainConfig) -> dict:
     return summary
 
 
-def _sample(replay_buffer, collector, fault_dir: Path):
-    """A batch; a write lock left behind by a dead worker is that worker's failure."""
+def _on_buffer(fn, collector, fault_dir: Path):
+    """``fn()``; a write lock left behind by a dead (or hung) worker is that worker's failure."""
     try:
-        return replay_buffer.sample()
-    except WriteLockLost:
+        return fn()
+    except WriteLockLost as lost:
         check_workers(collector, fault_dir)
-        raise
+        pids = [proc.pid for proc in collector.procs]
+        raise WorkerFailure(pids.index(lost.pid) if lost.pid in pids else -1, f"blocked the replay buffer ({lost})") from None
 
 
 def _restart(collector, start_collector, replay_buffer, gate: InsertGate, limit: int, inserted_before: int):
@@ -273,6 +288,15 @@ def _restart(collector, start_collector, replay_buffer, gate: InsertGate, limit:
     gate.rebase(replay_buffer.frames_seen - inserted_before)
     gate.set_limit(limit)
     return start_collector()
+
+
+def _frames_lost(gate_file: Path, checkpoint_frames: int) -> int:
+    """Frames the killed run collected after its last checkpoint: its gate file outlives it."""
+    if not gate_file.exists():  # the run ended cleanly: its final checkpoint holds everything
+        return 0
+    lost = max(0, InsertGate.read_claimed(gate_file) - checkpoint_frames)
+    log.warning("the previous run was killed: about %d frames collected after its last checkpoint are lost", lost)
+    return lost
 
 
 def _raise_terminated(signum, frame):
@@ -303,11 +327,15 @@ def _evaluate(cfg: TrainConfig, info: EnvInfo, learner, eval_actor, eval_env, lo
     logger.log_scalar("eval/return_std", std, step=progress.frames)
 
 
-def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Progress) -> Path:
-    progress.last_checkpoint_frames = progress.frames
-    return checkpointer.save(
-        progress.frames, {"learner": learner.state_dict(), "progress": asdict(progress)}, replay_buffer
-    )
+def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Progress, inserted_before: int) -> Path:
+    """Written under the buffer's write lock: no worker writes while the buffer is copied, so the
+    frame counter and the stored frames agree."""
+    with replay_buffer.write_lock:
+        progress.frames = replay_buffer.frames_seen - inserted_before
+        progress.last_checkpoint_frames = progress.frames
+        return checkpointer.save(
+            progress.frames, {"learner": learner.state_dict(), "progress": asdict(progress)}, replay_buffer
+        )
 
 
 def _restore(checkpointer: Checkpointer, learner, replay_buffer, policy) -> Progress:

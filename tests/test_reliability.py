@@ -129,7 +129,7 @@ def _hold_and_die(lock: OwnedLock) -> None:
 def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
     """TorchRL's shared buffer takes a plain lock in extend and sample: a worker killed
     mid-extend would hang the learner's next sample forever."""
-    lock = OwnedLock(timeout=30)
+    lock = OwnedLock(timeout=30)  # the holder is known dead long before
     holder = multiprocessing.get_context("spawn").Process(target=_hold_and_die, args=(lock,))
     holder.start()
     holder.join(30)
@@ -138,3 +138,128 @@ def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
         with lock:
             pass
     assert time.monotonic() - start < 2
+
+
+def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while claimed_frames(run_dir) < frames and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        raise AssertionError(f"the run ended early: {proc.stderr.read().decode()[-3000:]}")
+    assert claimed_frames(run_dir) >= frames, "the run did not get going"
+
+
+def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 3000, within: float = 5) -> dict:
+    """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
+    run_dir, shm = tmp_path / "run", shm_entries()
+    proc = launch(run_dir, f"total_frames={total}", "eval_every=100000")
+    try:
+        wait_for_claims(run_dir, kill_at, proc)
+        victim = random.choice(workers_of(proc))
+        killed_at = time.time()
+        victim.send_signal(sig)
+        stderr = proc.communicate(timeout=240)[1].decode()
+        assert proc.returncode == 0, stderr[-3000:]
+        summary = summary_of(run_dir)
+        assert summary["frames"] == total == summary["buffer_size"], summary
+        assert summary["worker_restarts"] == 1, summary
+        summary["detection_s"] = summary["worker_failures"][0]["detected_at"] - killed_at
+        assert summary["detection_s"] < within, summary
+        sizes = buffer_sizes(run_dir)
+        assert sizes == sorted(sizes), sizes
+        assert not psutil.pid_exists(victim.pid) or victim.status() == psutil.STATUS_ZOMBIE
+        assert shm_entries() <= shm, shm_entries() - shm
+        return summary
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1400)
+    assert "SIGKILL" in summary["worker_failures"][0]["reason"]
+
+
+def test_hung_worker_never_blocks_the_learner(tmp_path):
+    """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s."""
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1400, sig=signal.SIGSTOP, within=5 + 5)
+    reason = summary["worker_failures"][0]["reason"]
+    assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("trial", range(10))
+def test_sigkill_of_a_worker_at_random_times(tmp_path, trial):
+    random.seed(trial)
+    kill_one_worker_and_finish(tmp_path, kill_at=random.randrange(500, 2600))
+
+
+def test_sigkill_of_the_main_process_takes_the_workers_down(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, "total_frames=100000")
+    try:
+        wait_for_claims(run_dir, 1000, proc)
+        descendants = workers_of(proc)
+        assert len(descendants) >= 2
+        proc.kill()
+        proc.wait(10)
+        gone, alive = psutil.wait_procs(descendants, timeout=5)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
+    """Killed while the next checkpoint is half written: resume loads the previous one, logs the
+    frames lost, and the run goes on with counters, buffer and learner state in step."""
+    run_dir = tmp_path / "run"
+    checkpoints = run_dir / "checkpoints"
+    proc = launch(run_dir, "total_frames=100000", "checkpoint_every=600", "eval_every=100000")
+    try:
+        wait_for_claims(run_dir, 800, proc)
+        deadline = time.monotonic() + 120
+        while not Checkpointer(checkpoints).complete() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        while not any(checkpoints.glob(".tmp-*")) and time.monotonic() < deadline:
+            time.sleep(0.002)
+        complete_before = Checkpointer(checkpoints).complete()
+        assert any(checkpoints.glob(".tmp-*")) and complete_before, "no checkpoint write to interrupt"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    latest = Checkpointer(checkpoints).latest()
+    state = load_state(latest)
+    frames = state["progress"]["frames"]
+    assert state["learner"]["updates"] == state["progress"]["updates"] > 0
+    resumed = launch(run_dir, f"resume={run_dir}", f"total_frames={frames + 600}")
+    stderr = resumed.communicate(timeout=240)[1].decode()
+    assert resumed.returncode == 0, stderr[-3000:]
+    summary = summary_of(run_dir)
+    assert summary["frames"] == frames + 600 == summary["buffer_size"]
+    assert summary["frames_lost_on_resume"] > 0 and "are lost" in stderr, (summary, stderr[-2000:])
+    assert not any(checkpoints.glob(".tmp-*")), "the half-written checkpoint is cleaned up"
+
+
+@pytest.mark.parametrize("sig, group, code", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130), (signal.SIGINT, False, 130)])
+def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code):
+    run_dir, shm = tmp_path / "run", shm_entries()
+    proc = launch(run_dir, "total_frames=100000")
+    try:
+        wait_for_claims(run_dir, 1200, proc)  # past init_random_frames=400: workers up, updates running
+        descendants = workers_of(proc)
+        start = time.monotonic()
+        os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
+        assert proc.wait(timeout=30) == code, proc.stderr.read().decode()[-2000:]
+        assert time.monotonic() - start < 10
+        gone, alive = psutil.wait_procs(descendants, timeout=5)
+        assert not alive, alive
+        assert Checkpointer(run_dir / "checkpoints").latest() is not None
+        assert not any((run_dir / "checkpoints").glob(".tmp-*"))
+        assert json.loads((run_dir / "summary.json").read_text())["exit_code"] == code
+        assert shm_entries() <= shm, shm_entries() - shm
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
