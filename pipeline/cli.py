@@ -12,7 +12,8 @@ from pipeline.config import ConfigError, compose, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
        offpolicy eval RUN_DIR [--episodes N]   evaluate a run's latest checkpoint deterministically
-       offpolicy bench [--quick] [--json FILE]   learner updates/s, ours against TorchRL's losses"""
+       offpolicy bench [--quick] [--json FILE]   learner updates/s, ours against TorchRL's losses
+       offpolicy learning [--envs ..] [--algos ..] [--seeds ..]   the learning benchmark: grid, table, plots"""
 
 
 def _train_help() -> str:
@@ -43,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
         from pipeline.bench import main as bench
 
         return bench(rest)
+    if command == "learning":
+        from pipeline.learning import main as learning
+
+        return learning(rest)
     return _fail(f"unknown command {command!r}\n{USAGE}")
 
 

@@ -263,3 +263,35 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_path):
+    """A few minutes of training with a worker SIGKILLed every 20 s: the learner's resident
+    memory grows < 10% after warm-up; file descriptors and threads do not grow."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, "total_frames=30000", "eval_every=100000", "collector.max_worker_restarts=100",
+                  "replay.capacity=100000")
+    try:
+        wait_for_claims(run_dir, 3000, proc, timeout=300)
+        main = psutil.Process(proc.pid)
+        samples, kills = [], 0
+        while proc.poll() is None and claimed_frames(run_dir) < 27000:
+            time.sleep(20)
+            victims = workers_of(proc)
+            if proc.poll() is not None or not victims:
+                break
+            random.choice(victims).kill()
+            kills += 1
+            time.sleep(8)  # the restart has settled
+            samples.append((main.memory_info().rss, main.num_fds(), main.num_threads()))
+        stderr = proc.communicate(timeout=600)[1].decode()
+        assert proc.returncode == 0, stderr[-3000:]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    summary = summary_of(run_dir)
+    assert summary["worker_restarts"] == kills >= 5, (summary, kills)
+    (rss0, fds0, threads0), (rss1, fds1, threads1) = samples[1], samples[-1]
+    print(f"soak: {kills} kills, rss {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MiB, fds {fds0} -> {fds1}, threads {threads0} -> {threads1}")
+    assert rss1 < 1.10 * rss0 and fds1 <= fds0 + 2 and threads1 <= threads0 + 2, samples

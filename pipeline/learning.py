@@ -1,0 +1,152 @@
+"""``offpolicy learning``: train a grid of (env, algo, seed) runs, then tabulate and plot them.
+
+The grid, the frames per env, the targets and the published references are in
+``configs/learning.yaml``. Each run is an ordinary ``offpolicy train`` job under
+``OUT/<env>/<algo>-seed<seed>``; a run whose summary.json says it finished is not trained
+again, so an interrupted benchmark continues where it stopped. Results: ``OUT/results.json``,
+``OUT/table.md`` and ``OUT/curves-<env>.png`` (deterministic evaluation returns over frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+from pathlib import Path
+
+from omegaconf import OmegaConf
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from pipeline.config import CONFIG_DIR, ConfigError, compose
+
+log = logging.getLogger("offpolicy")
+ALGOS = ("sac", "td3", "ddpg")
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="offpolicy learning", description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="", help="comma-separated; default: every env of configs/learning.yaml")
+    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--seeds", default="", help="comma-separated; default: the file's seeds")
+    parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
+    parser.add_argument("--out", default="runs/learning")
+    parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
+    parser.add_argument("overrides", nargs="*", help="key=value passed to every run")
+    args = parser.parse_args(argv)
+    grid = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "learning.yaml"))
+    envs = args.envs.split(",") if args.envs else list(grid["envs"])
+    unknown = [e for e in envs if e not in grid["envs"]]
+    if unknown:
+        raise SystemExit(f"offpolicy learning: error: --envs {unknown} not in configs/learning.yaml")
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else grid["seeds"]
+    out = Path(args.out)
+    results = []
+    for env in envs:
+        spec = grid["envs"][env]
+        frames = args.frames or spec["frames"]
+        for algo in args.algos.split(","):
+            for seed in seeds:
+                run_dir = out / env / f"{algo}-seed{seed}"
+                if not args.report_only and not _finished(run_dir, frames):
+                    _train(env, algo, seed, frames, run_dir, [*spec["overrides"], *args.overrides])
+                if _finished(run_dir, frames):
+                    results.append(_result(run_dir, env, algo, seed, spec["targets"].get(algo)))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    table = markdown_table(results, grid)
+    (out / "table.md").write_text(table)
+    print(table)
+    for env in envs:
+        plot_curves([r for r in results if r["env"] == env], out / f"curves-{env}.png", grid["envs"][env])
+    return 0
+
+
+def _finished(run_dir: Path, frames: int) -> bool:
+    path = run_dir / "summary.json"
+    if not path.exists():
+        return False
+    summary = json.loads(path.read_text())
+    return summary["exit_code"] == 0 and summary["frames"] >= frames
+
+
+def _train(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> None:
+    from pipeline.train import train
+
+    try:
+        cfg = compose([
+            f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
+            f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
+            f"checkpoint_every={frames}", "logger.progress=false", *overrides,
+        ])
+    except ConfigError as err:
+        raise SystemExit(f"offpolicy learning: error: {err}") from None
+    log.info("learning benchmark: %s %s seed %d, %d frames -> %s", env, algo, seed, frames, run_dir)
+    train(cfg)
+
+
+def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    acc = EventAccumulator(str(run_dir / "tb")).Reload()
+    curve = [(e.step, e.value) for e in acc.Scalars("eval/return_mean")]
+    return {
+        "env": env, "algo": algo, "seed": seed, "frames": summary["frames"], "target": target,
+        "final_return": summary["eval_return_mean"], "wall_time_s": summary["wall_time_s"],
+        "env_frames_per_s": summary["env_frames_per_s"], "curve": curve,
+    }
+
+
+def markdown_table(results: list[dict], grid: dict) -> str:
+    """One row per (env, algo): mean ± std over seeds of the final return, against the target."""
+    rows = [
+        "| env | algo | frames | seeds | final return, mean ± std | per seed | target | met | wall time per run |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), ALGOS.index(k[1])))
+    for env, algo in keys:
+        runs = [r for r in results if (r["env"], r["algo"]) == (env, algo)]
+        finals = [r["final_return"] for r in runs]
+        mean = statistics.fmean(finals)
+        std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+        target = runs[0]["target"]
+        met = "report" if target is None else ("yes" if mean >= target else "no")
+        wall = statistics.fmean(r["wall_time_s"] for r in runs)
+        rows.append(
+            f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
+            f"{', '.join(f'{f:.0f}' for f in finals)} | {'–' if target is None else target} | {met} | {wall / 60:.1f} min |"
+        )
+    refs = [f"- {env}: {spec['references']}" for env, spec in grid["envs"].items() if any(r["env"] == env for r in results)]
+    return "\n".join(rows + ["", "References:", *refs]) + "\n"
+
+
+def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
+    """Mean evaluation return over frames per algo, the seeds' range shaded, targets dashed."""
+    if not results:
+        return
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("no plots: matplotlib is missing (pip install -e '.[bench]')")
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for algo in ALGOS:
+        curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
+        if not curves:
+            continue
+        steps = sorted(set.intersection(*(set(c) for c in curves)))
+        values = [[c[s] for c in curves] for s in steps]
+        (line,) = ax.plot(steps, [statistics.fmean(v) for v in values], label=f"{algo} ({len(curves)} seeds)")
+        ax.fill_between(steps, [min(v) for v in values], [max(v) for v in values], color=line.get_color(), alpha=0.2)
+        target = spec["targets"].get(algo)
+        if target is not None:
+            ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)
+    ax.set_xlabel("environment frames")
+    ax.set_ylabel("deterministic evaluation return")
+    ax.set_title(f"{results[0]['env']} (dashed: targets)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,60 @@
+"""Learning quality: the done/truncated distinction in collected data, the learning benchmark
+command, and (slow) the Pendulum target with 2 workers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from collectors.envs import make_env
+from helpers import FAST, run
+from pipeline.cli import main
+
+
+def test_time_limit_is_truncation_and_never_termination():
+    """Pendulum only ends by its 200-step limit: every episode end must bootstrap."""
+    env = make_env("Pendulum-v1")
+    env.set_seed(0)
+    data = env.rollout(450, break_when_any_done=False)
+    truncated = data["next", "truncated"].squeeze(-1)
+    assert truncated.nonzero().squeeze(-1).tolist() == [199, 399]
+    assert not data["next", "terminated"].any()
+    assert torch.equal(data["next", "done"], data["next", "truncated"])
+
+
+def test_termination_is_terminated_not_truncated():
+    """InvertedPendulum ends when the pole falls: those ends must not bootstrap."""
+    env = make_env("InvertedPendulum-v5")
+    env.set_seed(0)
+    data = env.rollout(300, break_when_any_done=False)
+    terminated = data["next", "terminated"].squeeze(-1)
+    assert terminated.any()
+    assert not data["next", "truncated"].squeeze(-1)[terminated].any()
+
+
+def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path, capsys):
+    out = tmp_path / "learning"
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac,td3", "--seeds", "0", "--frames", "1200",
+            "--out", str(out), *FAST]
+    assert main(argv) == 0
+    table = (out / "table.md").read_text()
+    assert "| Pendulum-v1 | sac | 1200 | 1 |" in table and "| Pendulum-v1 | td3 | 1200 | 1 |" in table
+    assert "RL Zoo" in table
+    results = json.loads((out / "results.json").read_text())
+    assert {r["algo"] for r in results} == {"sac", "td3"}
+    assert all(len(r["curve"]) >= 2 and r["curve"][-1][0] == 1200 for r in results)
+    assert (out / "curves-Pendulum-v1.png").stat().st_size > 10_000
+    # A second call trains nothing again: finished runs are reused.
+    mtime = (out / "Pendulum-v1" / "sac-seed0" / "summary.json").stat().st_mtime
+    assert main(argv) == 0
+    assert (out / "Pendulum-v1" / "sac-seed0" / "summary.json").stat().st_mtime == mtime
+
+
+@pytest.mark.slow
+def test_sac_reaches_the_pendulum_target_with_two_workers(tmp_path):
+    """The issue's target: > −200 at 20k frames (RL Zoo: −157), default hyperparameters."""
+    summary = run(tmp_path, "algo.width=256", "init_random_frames=1000", "total_frames=20000",
+                  "eval_every=5000", "eval_episodes=10", "collector.workers=2")
+    assert summary["eval_return_mean"] > -200, summary
