@@ -19,13 +19,14 @@ from collectors.guard import FATAL, read_faults
 
 
 class WorkerFailure(RuntimeError):
-    """A worker died, hung, or reported a fault. ``fault`` is its report, when it wrote one."""
+    """A worker died, hung, or reported a fault (``worker`` −1: all of them hung). ``fault`` is its
+    report, when it wrote one."""
 
     def __init__(self, worker: int, reason: str, fault: dict | None = None):
         self.worker, self.reason, self.fault = worker, reason, fault
         self.detected_at = time.time()
         detail = f": {fault['type']}: {fault['message']}" if fault else ""
-        super().__init__(f"worker {worker} {reason}{detail}")
+        super().__init__(f"{reason if worker < 0 else f'worker {worker} {reason}'}{detail}")
 
     def record(self) -> dict:
         """What summary.json keeps of it: who, how, and when it was seen."""
@@ -61,20 +62,45 @@ def find_failure(collector, fault_dir: Path) -> WorkerFailure | None:
     return None
 
 
-def supervised(collector, fault_dir: Path):
-    """Iterate ``collector``, raising a ``WorkerFailure`` in place of TorchRL's bare error."""
+class _NoBatch(Exception):
+    """Raised by SIGALRM inside TorchRL's wait; TorchRL may catch it and raise its own error."""
+
+    fired = False
+
+
+def _no_batch(signum, frame):
+    _NoBatch.fired = True
+    raise _NoBatch()
+
+
+def supervised(collector, fault_dir: Path, batch_timeout: float):
+    """Iterate ``collector``, raising a ``WorkerFailure`` in place of TorchRL's bare error, and
+    when no batch arrives within ``batch_timeout`` s (TorchRL waits forever on live but hung
+    workers). The wait is cut by SIGALRM, so this runs in the main thread."""
     batches = iter(collector)
-    while True:
-        try:
-            batch = next(batches)
-        except StopIteration:
-            return
-        except RuntimeError as err:
-            failure = find_failure(collector, fault_dir)
-            if failure is None:
-                raise
-            raise failure from err
-        yield batch
+    previous = signal.signal(signal.SIGALRM, _no_batch)
+    hung = WorkerFailure(-1, f"no worker delivered a batch within {batch_timeout:g} s")
+    try:
+        while True:
+            _NoBatch.fired = False
+            signal.setitimer(signal.ITIMER_REAL, batch_timeout)
+            try:
+                batch = next(batches)
+            except StopIteration:
+                return
+            except (RuntimeError, _NoBatch) as err:
+                if _NoBatch.fired:  # the workers it then kills did not die by themselves
+                    raise hung from None
+                failure = find_failure(collector, fault_dir)
+                if failure is None:
+                    raise
+                raise failure from err
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+            yield batch
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def check_workers(collector, fault_dir: Path) -> None:

@@ -61,7 +61,8 @@ class CollectorConfig:
     backend: str = doc("process (TorchRL multiprocess collectors)", "process")
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
-    timeout_s: float = doc("seconds a weight push waits for a worker before it counts as failed", 5.0)
+    timeout_s: float = doc("seconds a weight push (or a buffer write) may take before the worker counts as hung", 5.0)
+    batch_timeout_s: float = doc("seconds the learner waits for any batch before the workers count as hung", 60.0)
 
 
 @dataclass
@@ -180,6 +181,7 @@ def validate(c: TrainConfig) -> None:
         "algo.alpha_init": a.alpha_init,
         "utd_ratio": c.utd_ratio,
         "collector.timeout_s": c.collector.timeout_s,
+        "collector.batch_timeout_s": c.collector.batch_timeout_s,
     }
     for name, value in positive.items():
         if not value > 0:

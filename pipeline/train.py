@@ -152,7 +152,7 @@ def train(cfg: TrainConfig) -> dict:
     try:
         while progress.frames < cfg.total_frames:
             try:
-                for _ in supervised(collector, fault_dir):
+                for _ in supervised(collector, fault_dir, cfg.collector.batch_timeout_s):
                     new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
                     train_returns += episode_returns(replay_buffer, written, replay_buffer.write_count - written)
                     written = replay_buffer.write_count

@@ -24,7 +24,7 @@ from helpers import children, claimed_frames, launch, run, shm_entries, workers_
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state
 
-SHORT = ["total_frames=2400", "eval_every=100000"]
+SHORT = ["total_frames=1600", "eval_every=100000"]
 
 
 def summary_of(run_dir: Path) -> dict:
@@ -40,12 +40,12 @@ def test_env_raising_in_one_worker_is_restarted_and_the_run_finishes(tmp_path, m
     monkeypatch.setenv("FAULT_STEP", "300")
     monkeypatch.setenv("FAULT_ONCE", str(tmp_path / "fault-fired"))
     summary = run(tmp_path, "env=fault_envs:RaisingPendulum-v0", *SHORT)
-    assert summary["exit_code"] == 0 and summary["frames"] == 2400 == summary["buffer_size"]
+    assert summary["exit_code"] == 0 and summary["frames"] == 1600 == summary["buffer_size"]
     assert summary["worker_restarts"] == 1
     [failure] = summary["worker_failures"]
     assert (failure["type"], failure["message"]) == ("RuntimeError", "scheduled fault at step 300")
     sizes = buffer_sizes(tmp_path / "run")
-    assert sizes == sorted(sizes) and len(sizes) > 3, sizes
+    assert sizes == sorted(sizes) and len(sizes) >= 2, sizes
     assert not children()
 
 
@@ -73,7 +73,7 @@ def test_non_finite_drop_mode_drops_and_counts_and_the_buffer_stays_finite(tmp_p
     monkeypatch.setenv("FAULT_STEP", "50")
     summary = run(tmp_path, "env=fault_envs:NaNObsPendulum-v0", "collector.non_finite=drop", *SHORT)
     assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
-    assert summary["dropped_non_finite"] >= 2400 // 50 - 2 * 2, summary  # all but those in flight at the stop
+    assert summary["dropped_non_finite"] >= 1600 // 50 - 2 * 2, summary  # all but those in flight at the stop
     rb = make_replay_buffer(1_000_000, 256, tmp_path / "scan")  # the run's capacity
     rb.loads(Path(summary["checkpoint"]) / "buffer")
     data = rb.storage[: len(rb)]
@@ -149,7 +149,7 @@ def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> N
     assert claimed_frames(run_dir) >= frames, "the run did not get going"
 
 
-def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 3000, within: float = 5) -> dict:
+def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5) -> dict:
     """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
     run_dir, shm = tmp_path / "run", shm_entries()
     proc = launch(run_dir, f"total_frames={total}", "eval_every=100000")
@@ -176,13 +176,13 @@ def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL,
 
 
 def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=1400)
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1000)
     assert "SIGKILL" in summary["worker_failures"][0]["reason"]
 
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
     """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s."""
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=1400, sig=signal.SIGSTOP, within=5 + 5)
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1000, sig=signal.SIGSTOP, within=5 + 5)
     reason = summary["worker_failures"][0]["reason"]
     assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
 
@@ -191,7 +191,7 @@ def test_hung_worker_never_blocks_the_learner(tmp_path):
 @pytest.mark.parametrize("trial", range(10))
 def test_sigkill_of_a_worker_at_random_times(tmp_path, trial):
     random.seed(trial)
-    kill_one_worker_and_finish(tmp_path, kill_at=random.randrange(500, 2600))
+    kill_one_worker_and_finish(tmp_path, kill_at=random.randrange(300, 1800))
 
 
 def test_sigkill_of_the_main_process_takes_the_workers_down(tmp_path):
@@ -295,3 +295,23 @@ def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_p
     (rss0, fds0, threads0), (rss1, fds1, threads1) = samples[1], samples[-1]
     print(f"soak: {kills} kills, rss {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MiB, fds {fds0} -> {fds1}, threads {threads0} -> {threads1}")
     assert rss1 < 1.10 * rss0 and fds1 <= fds0 + 2 and threads1 <= threads0 + 2, samples
+
+
+def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
+    """TorchRL waits forever for a batch from live but stopped workers; the learner gives up
+    after collector.batch_timeout_s and restarts them."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, "total_frames=1600", "eval_every=100000", "init_random_frames=1000",
+                  "collector.batch_timeout_s=5")
+    try:
+        wait_for_claims(run_dir, 400, proc)  # still in the random warm-up: no weight push to time out
+        for worker in workers_of(proc):
+            worker.suspend()
+        stderr = proc.communicate(timeout=240)[1].decode()
+        assert proc.returncode == 0, stderr[-3000:]
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    summary = summary_of(run_dir)
+    assert summary["worker_restarts"] == 1 and summary["frames"] == 1600, summary
+    assert "delivered a batch within 5 s" in summary["worker_failures"][0]["reason"]

@@ -6,4 +6,5 @@ frames_per_batch: 200  # per worker, between two learner turns (the rate limiter
 backend: process
 non_finite: stop       # or drop: NaN/inf transitions are dropped and counted
 max_worker_restarts: 3 # failures survived by restarting the workers with the current weights
-timeout_s: 5.0         # a weight push waits this long for each worker's acknowledgment
+timeout_s: 5.0         # a weight push (or buffer write) taking longer: the worker counts as hung
+batch_timeout_s: 60.0  # no batch from any worker for this long: the workers count as hung
