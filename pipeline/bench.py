@@ -1,8 +1,13 @@
-"""``offpolicy bench``: learner updates/s of our losses against TorchRL's, side by side.
+"""``offpolicy bench``: the simulator limit, collection, the learner, and end to end, on one machine.
 
-Each configuration runs through the real ``Learner.update`` (loss, one backward, fused Adam,
-SoftUpdate) on HalfCheetah-sized data (obs 17, act 6). Configurations are measured in
-interleaved rounds and the median round is reported, so that a noisy machine biases none.
+1. ``simulator``: raw gymnasium steps/s of the env in one process, random actions.
+2. ``collection``: frames/s into the shared buffer with the real exploration policy, over
+   workers × envs_per_worker, sync and async; efficiency = frames/s ÷ (simulator × workers).
+3. ``learner``: updates/s through the real ``Learner.update`` (loss, one backward, fused Adam,
+   SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
+   in interleaved rounds (the median round is reported, so that a noisy machine biases none).
+4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3), with the
+   weight-push latency (publish → every worker's acknowledgment) and the policy lag under load.
 """
 
 from __future__ import annotations
@@ -11,8 +16,12 @@ import argparse
 import json
 import platform
 import statistics
+import tempfile
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
 
 import torch
 import torchrl.objectives as trl
@@ -130,6 +139,124 @@ def markdown(results: list[LearnerResult]) -> str:
     return "\n".join(rows)
 
 
+@dataclass
+class CollectionResult:
+    env: str
+    workers: int
+    envs_per_worker: int
+    sync: bool
+    frames_per_s: float
+    efficiency: float
+
+
+def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
+    """Raw ``env.step`` calls per second in this process, resets included."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    actions = [env.action_space.sample() for _ in range(1000)]
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        steps += len(actions)
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float, simulator: float) -> CollectionResult:
+    """Frames/s the workers write into the shared buffer with SAC's exploration policy, the
+    learner idle and the rate limiter open."""
+    from collectors.envs import inspect_env
+    from collectors.factory import make_collector, shutdown_collector
+    from pipeline.buffer import make_replay_buffer
+    from pipeline.builder import make_learner, make_loss, make_worker_policy
+    from pipeline.config import compose
+    from pipeline.rate_limiter import InsertGate
+
+    cfg = compose([f"env={env_id}", "device=cpu"])
+    info = inspect_env(env_id)
+    policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
+    fpb = 200 * envs_per_worker
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
+        (tmp / "faults").mkdir()
+        gate = InsertGate(tmp / "gate", fpb, limit=2**62)
+        collector = make_collector(
+            env_id, policy, replay_buffer, workers=workers, envs_per_worker=envs_per_worker,
+            frames_per_batch=fpb, sync=sync, init_random_frames=0, seed=0, fault_dir=tmp / "faults",
+            pre_collect_hook=gate,
+        )
+        try:
+            batches = iter(collector)
+            for _ in range(2 * workers):  # start-up: spawn, env construction, first rollouts
+                next(batches)
+            frames, start = replay_buffer.write_count, time.perf_counter()
+            while time.perf_counter() - start < seconds:
+                next(batches)
+            rate = (replay_buffer.write_count - frames) / (time.perf_counter() - start)
+        finally:
+            gate.close()
+            shutdown_collector(collector)
+    return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers))
+
+
+def bench_end_to_end(env_id: str, frames: int, learner_rate: float) -> dict:
+    """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate."""
+    from pipeline.config import compose
+    from pipeline.train import train
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = compose([
+            f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
+            f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
+        ])
+        summary = train(cfg)
+    keys = ("env_frames_per_s", "updates_per_s", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean")
+    result = {"env": env_id, "frames": frames, **{k: summary[k] for k in keys}, "learner_only_updates_per_s": learner_rate}
+    result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
+    return result
+
+
+def collection_markdown(simulator: float, results: list[CollectionResult]) -> str:
+    rows = [
+        f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
+        "",
+        "| workers | envs/worker | sync | frames/s | efficiency vs simulator × workers |",
+        "|---|---|---|---|---|",
+    ]
+    rows += [f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {100 * r.efficiency:.0f}% |" for r in results]
+    return "\n".join(rows)
+
+
+def plot(collection: list[CollectionResult], learner: list[LearnerResult], path: Path) -> None:
+    """Collection frames/s per configuration and learner updates/s per loss, as bars."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("no plot: matplotlib is missing (pip install -e '.[bench]')")
+        return
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    left.bar([f"{r.workers}w×{r.envs_per_worker}e\n{'sync' if r.sync else 'async'}" for r in collection],
+             [r.frames_per_s for r in collection])
+    left.set_ylabel("frames/s into the buffer")
+    left.set_title("collection")
+    right.bar([f"{r.algo} {r.impl}\n{'compiled' if r.compiled else 'eager'} B{r.batch_size}" for r in learner],
+              [r.updates_per_s for r in learner])
+    right.set_ylabel("updates/s")
+    right.set_title("learner")
+    right.tick_params(axis="x", labelrotation=90, labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="offpolicy bench", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="eager only, batch 256, fewer rounds")
@@ -137,22 +264,56 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--algos", default="sac,td3,ddpg")
     parser.add_argument("--batch-sizes", default=None, help="comma-separated (default 256,1024; --quick 256)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
+    parser.add_argument("--parts", default="simulator,collection,learner,end_to_end")
+    parser.add_argument("--md", help="write the tables to this Markdown file")
+    parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
-    compiled = [False] if args.quick else [False, True]
-    impls = ("ours", "torchrl", "torchrl-sota")
-    configs = [(a, impl, c) for a in args.algos.split(",") for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
-    batch_sizes = [256] if args.quick else [256, 1024]
-    if args.batch_sizes:
-        batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
-    results = []
-    for device in devices:
-        results += bench_learners(configs, batch_sizes, device, rounds=3 if args.quick else 5)
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(markdown(results))
+    parts = set(args.parts.split(","))
+    report: dict = {"machine": platform.platform(), "cpu_threads": torch.get_num_threads(), "torch": torch.__version__}
+    sections = [f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"]
+    collection: list[CollectionResult] = []
+    if parts & {"simulator", "collection"}:
+        report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
+        if "collection" in parts:
+            grid = [(1, 1, False), (2, 1, False), (2, 1, True), (2, 8, False)]
+            if not args.quick:
+                grid += [(1, 8, False), (2, 8, True), (2, 32, False)]
+            for workers, envs, sync in grid:
+                collection.append(bench_collection(args.env, workers, envs, sync, 3.0 if args.quick else 8.0, simulator))
+            report["collection"] = [asdict(r) for r in collection]
+        sections.append(collection_markdown(simulator, collection))
+    results: list[LearnerResult] = []
+    if parts & {"learner", "end_to_end"}:
+        devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+        compiled = [False] if args.quick else [False, True]
+        impls = ("ours", "torchrl", "torchrl-sota")
+        configs = [(a, impl, c) for a in args.algos.split(",") for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
+        batch_sizes = [256] if args.quick else [256, 1024]
+        if args.batch_sizes:
+            batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+        for device in devices:
+            results += bench_learners(configs, batch_sizes, device, rounds=3 if args.quick else 5)
+        report["learner"] = [asdict(r) for r in results]
+        sections.append(markdown(results))
+    if "end_to_end" in parts:
+        ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, "cpu")]
+        rate = ours[0].updates_per_s if ours else float("nan")
+        report["end_to_end"] = e2e = bench_end_to_end(args.env, 1500 if args.quick else 4000, rate)
+        sections.append(
+            f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
+            f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
+            f"{rate:.1f}; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
+            f"policy lag {e2e['policy_lag_mean']:.2f} versions"
+        )
+    text = "\n\n".join(sections)
+    print(text)
+    if args.md:
+        Path(args.md).write_text(text + "\n")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"machine": platform.platform(), "learner": [asdict(r) for r in results]}, f, indent=2)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    if args.plot:
+        plot(collection, results, Path(args.plot))
     return 0

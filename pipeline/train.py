@@ -143,6 +143,8 @@ def train(cfg: TrainConfig) -> dict:
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
     wall_before = progress.wall_time_s
     exit_code, error, restarts, failures = 0, "", 0, []
+    push_ms: list[float] = []  # each weight push, publish to every worker's acknowledgment
+    lags: list[float] = []
     rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "utd_ratio": 0.0}
     meter = StatsMeter()
     train_returns: list[float] = []
@@ -161,7 +163,9 @@ def train(cfg: TrainConfig) -> dict:
                         batch = _on_buffer(replay_buffer.sample, collector, fault_dir)
                         meter.add(learner.update(batch))
                         if learner.updates % cfg.publish_every == 0:
+                            pushed = time.perf_counter()
                             push_weights(collector, learner.publish(policy), fault_dir)
+                            push_ms.append(1000 * (time.perf_counter() - pushed))
                         check_workers(collector, fault_dir)
                     progress.updates = learner.updates
                     # One to two batches per worker ahead. A worker has at most one batch claimed and
@@ -179,6 +183,7 @@ def train(cfg: TrainConfig) -> dict:
                     if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
                         progress.last_log_frames = progress.frames
                         lag = policy_lag(batch, learner.version)
+                        lags.append(lag)
                         _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
                         logger.log_scalar("train/worker_restarts", restarts, step=progress.frames)
                         if train_returns:
@@ -250,6 +255,9 @@ def train(cfg: TrainConfig) -> dict:
         "eval_return_mean": progress.eval_return_mean,
         "eval_return_std": progress.eval_return_std,
         "policy_version": learner.version,
+        "weight_push_ms_median": _quantile(push_ms, 0.5),
+        "weight_push_ms_p95": _quantile(push_ms, 0.95),
+        "policy_lag_mean": sum(lags) / len(lags) if lags else float("nan"),
         "buffer_size": len(replay_buffer),
         "frames_lost_on_resume": lost_on_resume,
         "worker_restarts": restarts,
@@ -288,6 +296,10 @@ def _restart(collector, start_collector, replay_buffer, gate: InsertGate, limit:
     gate.rebase(replay_buffer.frames_seen - inserted_before)
     gate.set_limit(limit)
     return start_collector()
+
+
+def _quantile(values: list[float], q: float) -> float:
+    return float(np.quantile(values, q)) if values else float("nan")
 
 
 def _frames_lost(gate_file: Path, checkpoint_frames: int) -> int:

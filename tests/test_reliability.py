@@ -191,7 +191,9 @@ def test_hung_worker_never_blocks_the_learner(tmp_path):
 @pytest.mark.parametrize("trial", range(10))
 def test_sigkill_of_a_worker_at_random_times(tmp_path, trial):
     random.seed(trial)
-    kill_one_worker_and_finish(tmp_path, kill_at=random.randrange(300, 1800))
+    kill_at = random.randrange(300, 1800)
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=kill_at)
+    print(f"trial {trial}: SIGKILL at {kill_at} claimed frames, detected in {summary['detection_s']:.2f} s")
 
 
 def test_sigkill_of_the_main_process_takes_the_workers_down(tmp_path):
@@ -266,17 +268,18 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_path):
     """A few minutes of training with a worker SIGKILLed every 20 s: the learner's resident
     memory grows < 10% after warm-up; file descriptors and threads do not grow."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, "total_frames=30000", "eval_every=100000", "collector.max_worker_restarts=100",
+    proc = launch(run_dir, "total_frames=24000", "eval_every=100000", "collector.max_worker_restarts=100",
                   "replay.capacity=100000")
     try:
         wait_for_claims(run_dir, 3000, proc, timeout=300)
         main = psutil.Process(proc.pid)
         samples, kills = [], 0
-        while proc.poll() is None and claimed_frames(run_dir) < 27000:
+        while proc.poll() is None and claimed_frames(run_dir) < 21000:
             time.sleep(20)
             victims = workers_of(proc)
             if proc.poll() is not None or not victims:

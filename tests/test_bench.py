@@ -1,0 +1,35 @@
+"""``offpolicy bench``: every part measures something and lands in the JSON, Markdown and plot."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.cli import main
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_every_part(tmp_path):
+    out = tmp_path / "bench"
+    argv = ["bench", "--quick", "--algos", "sac", "--env", "Pendulum-v1",
+            "--json", f"{out}.json", "--md", f"{out}.md", "--plot", f"{out}.png"]
+    assert main(argv) == 0
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert report["simulator_steps_per_s"] > 1000
+    assert {(r["workers"], r["envs_per_worker"], r["sync"]) for r in report["collection"]} >= {(1, 1, False), (2, 8, False)}
+    assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] for r in report["collection"])
+    assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
+    e2e = report["end_to_end"]
+    assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
+    assert "simulator limit" in (tmp_path / "bench.md").read_text()
+    assert (tmp_path / "bench.png").stat().st_size > 10_000
+
+
+def test_simulator_part_alone(tmp_path):
+    """``--parts`` selects: the simulator limit alone runs in seconds and writes only its key."""
+    argv = ["bench", "--quick", "--parts", "simulator", "--env", "Pendulum-v1", "--json", str(tmp_path / "b.json")]
+    assert main(argv) == 0
+    report = json.loads((tmp_path / "b.json").read_text())
+    assert report["simulator_steps_per_s"] > 1000
+    assert not {"collection", "learner", "end_to_end"} & set(report)
