@@ -217,8 +217,7 @@ def train(cfg: TrainConfig) -> dict:
                     exit_code, error = 1, f"{failure}{why}"
                     break
                 learner.publish(policy)
-                limit = limiter.insert_limit(learner.updates, tolerance, cfg.total_frames)
-                collector = _restart(collector, start_collector, replay_buffer, gate, limit, inserted_before)
+                collector = _restart(collector, start_collector, replay_buffer, gate, inserted_before, cfg.total_frames)
                 restarts += 1
                 log.warning("restarted the workers (%d of %d allowed) with policy version %d",
                             restarts, cfg.collector.max_worker_restarts, learner.version)
@@ -284,17 +283,20 @@ def _on_buffer(fn, collector, fault_dir: Path):
         raise WorkerFailure(pids.index(lost.pid) if lost.pid in pids else -1, f"blocked the replay buffer ({lost})") from None
 
 
-def _restart(collector, start_collector, replay_buffer, gate: InsertGate, limit: int, inserted_before: int):
+def _restart(collector, start_collector, replay_buffer, gate: InsertGate, inserted_before: int, total_frames: int):
     """Stop what is left of the workers, then start fresh ones (``policy`` holds the current weights).
 
     The buffer's data stay; its write lock is new (a killed worker may hold the old one), and
-    the gate forgets the claims of the workers that are gone.
+    the gate forgets the claims of the workers that are gone. Frames a dead worker inserted
+    without telling the loop are counted only at the next batch, so the gate lets one batch per
+    worker through whatever the ratio: otherwise no batch could ever arrive.
     """
     gate.close()
     shutdown_collector(collector)
     replay_buffer.share(True)
-    gate.rebase(replay_buffer.frames_seen - inserted_before)
-    gate.set_limit(limit)
+    frames = replay_buffer.frames_seen - inserted_before
+    gate.rebase(frames)
+    gate.set_limit(min(frames + collector.num_workers * gate.frames_per_batch, total_frames))
     return start_collector()
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +41,30 @@ def claimed_frames(run_dir: Path) -> int:
 
 
 def launch(run_dir: Path, *overrides: str, env: dict | None = None) -> subprocess.Popen:
-    """``python -m pipeline train`` in its own session (so a test can signal its group)."""
-    return subprocess.Popen(
+    """``python -m pipeline train`` in its own session (so a test can signal its group).
+
+    Its stderr goes to a file beside the run (a pipe nobody reads would block it once full).
+    """
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    log = open(run_dir.parent / f"{run_dir.name}-{time.monotonic_ns()}.stderr", "w+b")
+    proc = subprocess.Popen(
         [sys.executable, "-m", "pipeline", "train", *FAST, f"run_dir={run_dir}", *overrides],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        stdout=subprocess.DEVNULL, stderr=log, start_new_session=True,
         env={**os.environ, "PYTHONPATH": str(TESTS), **(env or {})},
     )
+    proc.stderr_log = log
+    return proc
+
+
+def stderr_of(proc: subprocess.Popen) -> str:
+    proc.stderr_log.seek(0)
+    return proc.stderr_log.read().decode(errors="replace")
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> str:
+    """Wait for the run to end; its stderr."""
+    proc.wait(timeout)
+    return stderr_of(proc)
 
 
 def workers_of(proc: subprocess.Popen) -> list[psutil.Process]:

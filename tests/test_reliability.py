@@ -20,7 +20,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError
-from helpers import children, claimed_frames, launch, run, shm_entries, workers_of
+from helpers import children, claimed_frames, finish, launch, run, shm_entries, stderr_of, workers_of
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state
 
@@ -145,7 +145,7 @@ def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> N
     while claimed_frames(run_dir) < frames and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
     if proc.poll() is not None:
-        raise AssertionError(f"the run ended early: {proc.stderr.read().decode()[-3000:]}")
+        raise AssertionError(f"the run ended early: {stderr_of(proc)[-3000:]}")
     assert claimed_frames(run_dir) >= frames, "the run did not get going"
 
 
@@ -158,7 +158,7 @@ def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL,
         victim = random.choice(workers_of(proc))
         killed_at = time.time()
         victim.send_signal(sig)
-        stderr = proc.communicate(timeout=240)[1].decode()
+        stderr = finish(proc, 240)
         assert proc.returncode == 0, stderr[-3000:]
         summary = summary_of(run_dir)
         assert summary["frames"] == total == summary["buffer_size"], summary
@@ -237,7 +237,7 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     frames = state["progress"]["frames"]
     assert state["learner"]["updates"] == state["progress"]["updates"] > 0
     resumed = launch(run_dir, f"resume={run_dir}", f"total_frames={frames + 600}")
-    stderr = resumed.communicate(timeout=240)[1].decode()
+    stderr = finish(resumed, 240)
     assert resumed.returncode == 0, stderr[-3000:]
     summary = summary_of(run_dir)
     assert summary["frames"] == frames + 600 == summary["buffer_size"]
@@ -254,7 +254,7 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
         descendants = workers_of(proc)
         start = time.monotonic()
         os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
-        assert proc.wait(timeout=30) == code, proc.stderr.read().decode()[-2000:]
+        assert proc.wait(timeout=30) == code, stderr_of(proc)[-2000:]
         assert time.monotonic() - start < 10
         gone, alive = psutil.wait_procs(descendants, timeout=5)
         assert not alive, alive
@@ -288,7 +288,7 @@ def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_p
             kills += 1
             time.sleep(8)  # the restart has settled
             samples.append((main.memory_info().rss, main.num_fds(), main.num_threads()))
-        stderr = proc.communicate(timeout=600)[1].decode()
+        stderr = finish(proc, 600)
         assert proc.returncode == 0, stderr[-3000:]
     finally:
         if proc.poll() is None:
@@ -310,7 +310,7 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
         wait_for_claims(run_dir, 400, proc)  # still in the random warm-up: no weight push to time out
         for worker in workers_of(proc):
             worker.suspend()
-        stderr = proc.communicate(timeout=240)[1].decode()
+        stderr = finish(proc, 240)
         assert proc.returncode == 0, stderr[-3000:]
     finally:
         if proc.poll() is None:
