@@ -292,7 +292,7 @@ def _restart(collector, start_collector, replay_buffer, gate: InsertGate, insert
     worker through whatever the ratio: otherwise no batch could ever arrive.
     """
     gate.close()
-    shutdown_collector(collector)
+    shutdown_collector(collector, timeout=3.0)  # a hung worker is killed after 3 s, not 10
     replay_buffer.share(True)
     frames = replay_buffer.frames_seen - inserted_before
     gate.rebase(frames)

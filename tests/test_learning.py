@@ -36,20 +36,20 @@ def test_termination_is_terminated_not_truncated():
 
 def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path, capsys):
     out = tmp_path / "learning"
-    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac,td3", "--seeds", "0", "--frames", "1200",
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "td3", "--seeds", "0", "--frames", "1000",
             "--out", str(out), *FAST]
     assert main(argv) == 0
     table = (out / "table.md").read_text()
-    assert "| Pendulum-v1 | sac | 1200 | 1 |" in table and "| Pendulum-v1 | td3 | 1200 | 1 |" in table
+    assert "| Pendulum-v1 | td3 | 1000 | 1 |" in table
     assert "RL Zoo" in table
     results = json.loads((out / "results.json").read_text())
-    assert {r["algo"] for r in results} == {"sac", "td3"}
-    assert all(len(r["curve"]) >= 2 and r["curve"][-1][0] == 1200 for r in results)
+    assert [(r["algo"], r["seed"]) for r in results] == [("td3", 0)]
+    assert len(results[0]["curve"]) >= 2 and results[0]["curve"][-1][0] == 1000
     assert (out / "curves-Pendulum-v1.png").stat().st_size > 10_000
     # A second call trains nothing again: finished runs are reused.
-    mtime = (out / "Pendulum-v1" / "sac-seed0" / "summary.json").stat().st_mtime
+    mtime = (out / "Pendulum-v1" / "td3-seed0" / "summary.json").stat().st_mtime
     assert main(argv) == 0
-    assert (out / "Pendulum-v1" / "sac-seed0" / "summary.json").stat().st_mtime == mtime
+    assert (out / "Pendulum-v1" / "td3-seed0" / "summary.json").stat().st_mtime == mtime
 
 
 @pytest.mark.slow

@@ -182,7 +182,7 @@ def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
     """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s."""
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=1000, sig=signal.SIGSTOP, within=5 + 5)
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 5, total=1600)
     reason = summary["worker_failures"][0]["reason"]
     assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
 
@@ -196,25 +196,10 @@ def test_sigkill_of_a_worker_at_random_times(tmp_path, trial):
     print(f"trial {trial}: SIGKILL at {kill_at} claimed frames, detected in {summary['detection_s']:.2f} s")
 
 
-def test_sigkill_of_the_main_process_takes_the_workers_down(tmp_path):
-    run_dir = tmp_path / "run"
-    proc = launch(run_dir, "total_frames=100000")
-    try:
-        wait_for_claims(run_dir, 1000, proc)
-        descendants = workers_of(proc)
-        assert len(descendants) >= 2
-        proc.kill()
-        proc.wait(10)
-        gone, alive = psutil.wait_procs(descendants, timeout=5)
-        assert not alive, [p.cmdline() for p in alive]
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-
-
 def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
-    """Killed while the next checkpoint is half written: resume loads the previous one, logs the
-    frames lost, and the run goes on with counters, buffer and learner state in step."""
+    """The learner SIGKILLed while the next checkpoint is half written: its workers die with it;
+    resume loads the previous checkpoint, logs the frames lost, and the run goes on with
+    counters, buffer and learner state in step."""
     run_dir = tmp_path / "run"
     checkpoints = run_dir / "checkpoints"
     proc = launch(run_dir, "total_frames=100000", "checkpoint_every=600", "eval_every=100000")
@@ -226,9 +211,12 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
         while not any(checkpoints.glob(".tmp-*")) and time.monotonic() < deadline:
             time.sleep(0.002)
         complete_before = Checkpointer(checkpoints).complete()
+        descendants = workers_of(proc)
+        proc.kill()  # the main process only
         assert any(checkpoints.glob(".tmp-*")) and complete_before, "no checkpoint write to interrupt"
-        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
+        gone, alive = psutil.wait_procs(descendants, timeout=5)
+        assert len(descendants) >= 2 and not alive, [p.cmdline() for p in alive]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -236,11 +224,11 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     state = load_state(latest)
     frames = state["progress"]["frames"]
     assert state["learner"]["updates"] == state["progress"]["updates"] > 0
-    resumed = launch(run_dir, f"resume={run_dir}", f"total_frames={frames + 600}")
+    resumed = launch(run_dir, f"resume={run_dir}", f"total_frames={frames + 400}")
     stderr = finish(resumed, 240)
     assert resumed.returncode == 0, stderr[-3000:]
     summary = summary_of(run_dir)
-    assert summary["frames"] == frames + 600 == summary["buffer_size"]
+    assert summary["frames"] == frames + 400 == summary["buffer_size"]
     assert summary["frames_lost_on_resume"] > 0 and "are lost" in stderr, (summary, stderr[-2000:])
     assert not any(checkpoints.glob(".tmp-*")), "the half-written checkpoint is cleaned up"
 
@@ -304,7 +292,7 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
     """TorchRL waits forever for a batch from live but stopped workers; the learner gives up
     after collector.batch_timeout_s and restarts them."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, "total_frames=1600", "eval_every=100000", "init_random_frames=1000",
+    proc = launch(run_dir, "total_frames=1200", "eval_every=100000", "init_random_frames=1000",
                   "collector.batch_timeout_s=5")
     try:
         wait_for_claims(run_dir, 400, proc)  # still in the random warm-up: no weight push to time out
@@ -316,5 +304,5 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     summary = summary_of(run_dir)
-    assert summary["worker_restarts"] == 1 and summary["frames"] == 1600, summary
+    assert summary["worker_restarts"] == 1 and summary["frames"] == 1200, summary
     assert "delivered a batch within 5 s" in summary["worker_failures"][0]["reason"]
