@@ -138,12 +138,16 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
     )
 
 
-def episode_returns(replay_buffer: ReplayBuffer, start: int, count: int) -> list[float]:
-    """Returns of the episodes that ended among the ``count`` frames written from ``start`` on."""
+def written_since(replay_buffer: ReplayBuffer, start: int):
+    """The frames written from write count ``start`` on (at most a buffer's worth); None if none."""
+    count = replay_buffer.write_count - start
     if count <= 0:
-        return []
+        return None
     capacity = replay_buffer.storage.max_size
-    index = torch.arange(start, start + min(count, capacity)) % capacity
-    frames = replay_buffer.storage[index]
+    return replay_buffer.storage[torch.arange(start, start + min(count, capacity)) % capacity]
+
+
+def episode_returns(frames) -> list[float]:
+    """Returns of the episodes that ended among ``frames``."""
     done = frames.get(("next", "done")).squeeze(-1)
     return frames.get(("next", "episode_reward")).squeeze(-1)[done].tolist()

@@ -148,6 +148,7 @@ class Learner:
         self._actor_term_seen = state["actor_term_seen"]
 
 
-def policy_lag(batch: TensorDictBase, version: int) -> float:
-    """How many publications behind the learner the sampled data's policies were, on average."""
-    return float(version - batch.get(VERSION_KEY).double().mean())
+def policy_lag(frames: TensorDictBase, version: int) -> float:
+    """How many publications behind the learner the policies that acted in ``frames`` were, on
+    average: for fresh frames, the workers' staleness; for a sampled batch, the data's age."""
+    return float(version - frames.get(VERSION_KEY).double().mean())

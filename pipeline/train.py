@@ -34,7 +34,7 @@ from tqdm import tqdm
 from collectors.envs import EnvInfo, inspect_env, make_env
 from collectors.factory import make_collector, shutdown_collector
 from collectors.supervisor import WorkerFailure, check_workers, push_weights, supervised
-from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer
+from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
 from pipeline.config import TrainConfig
@@ -144,7 +144,7 @@ def train(cfg: TrainConfig) -> dict:
     wall_before = progress.wall_time_s
     exit_code, error, restarts, failures = 0, "", 0, []
     push_ms: list[float] = []  # each weight push, publish to every worker's acknowledgment
-    lags: list[float] = []
+    lags: list[float] = []  # versions between the learner and the policy that acted, per batch
     rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "utd_ratio": 0.0}
     meter = StatsMeter()
     train_returns: list[float] = []
@@ -156,8 +156,11 @@ def train(cfg: TrainConfig) -> dict:
             try:
                 for _ in supervised(collector, fault_dir, cfg.collector.batch_timeout_s):
                     new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
-                    train_returns += episode_returns(replay_buffer, written, replay_buffer.write_count - written)
+                    fresh = written_since(replay_buffer, written)
                     written = replay_buffer.write_count
+                    if fresh is not None:
+                        train_returns += episode_returns(fresh)
+                        lags.append(policy_lag(fresh, learner.version))
                     progress.frames += new_frames
                     for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                         batch = _on_buffer(replay_buffer.sample, collector, fault_dir)
@@ -182,8 +185,7 @@ def train(cfg: TrainConfig) -> dict:
                     }
                     if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
                         progress.last_log_frames = progress.frames
-                        lag = policy_lag(batch, learner.version)
-                        lags.append(lag)
+                        lag = {"policy_lag": lags[-1] if lags else 0.0, "sample_age": policy_lag(batch, learner.version)}
                         _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
                         logger.log_scalar("train/worker_restarts", restarts, step=progress.frames)
                         if train_returns:
@@ -323,12 +325,13 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _log_train(logger, frames: int, stats: dict, rates: dict, lag: float, buffer_size: int) -> None:
+def _log_train(logger, frames: int, stats: dict, rates: dict, lag: dict, buffer_size: int) -> None:
     for key, value in stats.items():
         logger.log_scalar(f"train/{key}", value, step=frames)
     for key, value in rates.items():
         logger.log_scalar(f"perf/{key}", value, step=frames)
-    logger.log_scalar("train/policy_lag", lag, step=frames)
+    for key, value in lag.items():
+        logger.log_scalar(f"train/{key}", value, step=frames)
     logger.log_scalar("train/buffer_size", buffer_size, step=frames)
 
 

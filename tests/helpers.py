@@ -62,9 +62,11 @@ def stderr_of(proc: subprocess.Popen) -> str:
 
 
 def finish(proc: subprocess.Popen, timeout: float) -> str:
-    """Wait for the run to end; its stderr."""
+    """Wait for the run to end successfully; its stderr."""
     proc.wait(timeout)
-    return stderr_of(proc)
+    stderr = stderr_of(proc)
+    assert proc.returncode == 0, stderr[-3000:]
+    return stderr
 
 
 def workers_of(proc: subprocess.Popen) -> list[psutil.Process]:
