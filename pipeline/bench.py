@@ -7,7 +7,8 @@
    SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
    in interleaved rounds (the median round is reported, so that a noisy machine biases none).
 4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3), with the
-   weight-push latency (publish → every worker's acknowledgment) and the policy lag under load.
+   weight-push latency (publish → every worker's acknowledgment) and the policy lag under load,
+   and Stable-Baselines3's SAC at one update per step when it is installed (``.[bench]``).
 """
 
 from __future__ import annotations
@@ -221,6 +222,20 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float) -> dict:
     return result
 
 
+def bench_sb3(env_id: str, steps: int) -> float | None:
+    """Stable-Baselines3 SAC env steps/s at one update per step (same sizes), when installed."""
+    try:
+        from stable_baselines3 import SAC
+    except ImportError:
+        return None
+    model = SAC("MlpPolicy", env_id, learning_starts=256, batch_size=256, train_freq=1, gradient_steps=1,
+                policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=0, verbose=0)
+    model.learn(512)  # warm-up: past learning_starts, updates running
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - start)
+
+
 def collection_markdown(simulator: float, results: list[CollectionResult]) -> str:
     rows = [
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
@@ -302,11 +317,15 @@ def main(argv: list[str]) -> int:
         ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, "cpu")]
         rate = ours[0].updates_per_s if ours else float("nan")
         report["end_to_end"] = e2e = bench_end_to_end(args.env, 1500 if args.quick else 4000, rate)
+        sb3 = bench_sb3(args.env, 500 if args.quick else 2000)
+        e2e["sb3_sac_steps_per_s"] = sb3
+        e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
         sections.append(
             f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
             f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
             f"{rate:.1f}; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
-            f"policy lag {e2e['policy_lag_mean']:.2f} versions"
+            f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
+            + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3 else "Stable-Baselines3 not installed")
         )
     text = "\n\n".join(sections)
     print(text)
