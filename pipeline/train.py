@@ -8,7 +8,7 @@
         raise the workers' insert gate to what the updates have consumed, plus a tolerance
 
 Collectors cannot run ahead: each worker claims its next batch from the gate, which allows at
-most two batches per worker beyond the ratio and nothing past ``total_frames``.
+most two batches per worker beyond the ratio and nothing past ``total_frames`` (rounded up to whole batches).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import math
 import random
 import shutil
 import signal
@@ -113,7 +114,9 @@ def train(cfg: TrainConfig) -> dict:
 
     workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
     tolerance = 2 * workers * fpb
-    limit = limiter.insert_limit(learner.updates, tolerance, cfg.total_frames)
+    # Workers claim whole batches: a cap that is not a multiple of a batch would admit none at the end.
+    frame_cap = math.ceil(cfg.total_frames / fpb) * fpb
+    limit = limiter.insert_limit(learner.updates, tolerance, frame_cap)
     gate = InsertGate(run_dir / "insert_gate", fpb, limit=limit, claimed=progress.frames)
     fault_dir = run_dir / "faults"
     shutil.rmtree(fault_dir, ignore_errors=True)
@@ -176,7 +179,7 @@ def train(cfg: TrainConfig) -> dict:
                     # message arrives mid-collection) and are handed back, so the gate never deadlocks.
                     inserted = replay_buffer.frames_seen - inserted_before
                     lost = max(0, gate.claimed - inserted - workers * fpb)
-                    gate.set_limit(limiter.insert_limit(learner.updates, tolerance, cfg.total_frames) + lost)
+                    gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
                     elapsed = time.monotonic() - start
                     rates = {
                         "env_frames_per_s": (progress.frames - start_frames) / elapsed,
@@ -219,7 +222,7 @@ def train(cfg: TrainConfig) -> dict:
                     exit_code, error = 1, f"{failure}{why}"
                     break
                 learner.publish(policy)
-                collector = _restart(collector, start_collector, replay_buffer, gate, inserted_before, cfg.total_frames)
+                collector = _restart(collector, start_collector, replay_buffer, gate, inserted_before, frame_cap)
                 restarts += 1
                 log.warning("restarted the workers (%d of %d allowed) with policy version %d",
                             restarts, cfg.collector.max_worker_restarts, learner.version)

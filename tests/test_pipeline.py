@@ -141,3 +141,11 @@ def test_sac_learns_pendulum_quickly(tmp_path):
     """The default suite's learning check: a uniform random policy scores about −1200."""
     summary = run(tmp_path, "algo.width=128", "total_frames=6000", "init_random_frames=1000", "eval_every=6000", "eval_episodes=5")
     assert summary["eval_return_mean"] > -900, summary
+
+
+def test_total_frames_not_a_multiple_of_the_batch_ends_the_run(tmp_path):
+    """Workers claim whole batches: the last one may pass total_frames, but must be admitted
+    (a cap at exactly 1100 admitted no batch past 1000 and the run hung)."""
+    summary = run(tmp_path, "total_frames=1100", "eval_every=100000")
+    assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
+    assert 1100 <= summary["frames"] <= 1200
