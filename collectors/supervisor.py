@@ -40,9 +40,7 @@ class WorkerFailure(RuntimeError):
         return self.fault is not None and self.fault["type"] in FATAL
 
 
-def describe_exit(exitcode: int | None) -> str:
-    if exitcode is None:
-        return "stopped answering"
+def describe_exit(exitcode: int) -> str:
     if exitcode < 0:
         return f"was killed by {signal.Signals(-exitcode).name}"
     return f"exited with code {exitcode}"
