@@ -31,7 +31,8 @@ class EnvInfo:
 
 @dataclass(frozen=True)
 class WorkerSpec:
-    """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy."""
+    """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy, and
+    the learner's pid when the worker is its child (a Ray actor is not: 0)."""
 
     worker: int
     fault_dir: Path
@@ -47,7 +48,7 @@ def make_env(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None) -
     carries the running return, so the learner reads training returns off the buffer. In a
     worker, each gymnasium env is wrapped in an ``EnvGuard``.
     """
-    if worker is not None and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
+    if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
     makers = [partial(_make_gym, env_id, worker, index) for index in range(num_envs)]
     if num_envs > 1:

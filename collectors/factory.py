@@ -1,4 +1,5 @@
-"""The TorchRL multiprocess collector whose workers write straight into the shared buffer."""
+"""The TorchRL multiprocess collector whose workers write straight into the shared buffer, and the
+handle the training loop drives it through (the Ray backend offers the same one)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 
 from collectors.envs import WorkerSpec, env_factory
-from collectors.supervisor import BoundedWeightSync
+from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
+from pipeline.buffer import WriteLockLost
 
 
 def make_collector(
@@ -71,3 +73,36 @@ def shutdown_collector(collector, timeout: float = 10.0) -> None:
     collector.shutdown(timeout=timeout)
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
         scheme.shutdown()
+
+
+class ProcessWorkers:
+    """The training loop's handle on the process backend: batches, pushes, failure checks, stop.
+
+    ``batches()`` yields once per batch a worker has inserted into the shared buffer itself.
+    """
+
+    def __init__(self, collector, fault_dir: Path, batch_timeout: float):
+        self.collector, self.fault_dir, self.batch_timeout = collector, fault_dir, batch_timeout
+        self.num_workers = collector.num_workers
+
+    def batches(self):
+        return supervised(self.collector, self.fault_dir, self.batch_timeout)
+
+    def push(self, weights) -> None:
+        push_weights(self.collector, weights, self.fault_dir)
+
+    def check(self) -> None:
+        check_workers(self.collector, self.fault_dir)
+
+    def on_buffer(self, fn):
+        """``fn()``; a write lock left behind by a dead (or hung) worker is that worker's failure."""
+        try:
+            return fn()
+        except WriteLockLost as lost:
+            self.check()
+            pids = [proc.pid for proc in self.collector.procs]
+            worker = pids.index(lost.pid) if lost.pid in pids else -1
+            raise WorkerFailure(worker, f"blocked the replay buffer ({lost})") from None
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        shutdown_collector(self.collector, timeout)

@@ -5,6 +5,7 @@ defaults:
   - collector: default
   - replay: default
   - logger: default
+  - ray: default
   - _self_
 
 env: Pendulum-v1          # any gymnasium id with a Box action space

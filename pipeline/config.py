@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.util
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -20,6 +21,7 @@ from collectors.guard import NON_FINITE_MODES
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ALGOS = ("sac", "td3", "ddpg", "sac_v1")
+BACKENDS = ("process", "ray")
 
 
 class ConfigError(ValueError):
@@ -58,7 +60,7 @@ class CollectorConfig:
     envs_per_worker: int = doc("environments batched inside each worker (gymnasium vector env)", 1)
     sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
     frames_per_batch: int = doc("frames each worker collects between two learner turns", 200)
-    backend: str = doc("process (TorchRL multiprocess collectors)", "process")
+    backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
     timeout_s: float = doc("seconds a weight push (or a buffer write) may take before the worker counts as hung", 5.0)
@@ -68,6 +70,13 @@ class CollectorConfig:
 @dataclass
 class ReplayConfig:
     capacity: int = doc("replay buffer capacity |D| in transitions", 1_000_000)
+
+
+@dataclass
+class RayConfig:
+    address: str = doc("a running Ray cluster to join (auto, or host:port); empty starts a local one", "")
+    num_cpus: int = doc("CPUs of the local Ray instance; 0 means collector.workers × ray.cpus_per_worker", 0)
+    cpus_per_worker: float = doc("CPUs Ray reserves for each collector actor", 1.0)
 
 
 @dataclass
@@ -82,6 +91,7 @@ class TrainConfig:
     collector: CollectorConfig = doc("data collection (group configs/collector)", factory=CollectorConfig)
     replay: ReplayConfig = doc("replay buffer (group configs/replay)", factory=ReplayConfig)
     logger: LoggerConfig = doc("logging (group configs/logger)", factory=LoggerConfig)
+    ray: RayConfig = doc("the Ray backend, collector.backend=ray (group configs/ray)", factory=RayConfig)
     env: str = doc("gymnasium environment id with a Box action space", "Pendulum-v1")
     seed: int = doc("random seed of the learner, workers and evaluation", 0)
     total_frames: int = doc("environment frames to collect", 12_000)
@@ -99,7 +109,13 @@ class TrainConfig:
     compile: bool = doc("torch.compile the loss forward", False)
 
 
-_GROUPS = {"algo": AlgoConfig, "collector": CollectorConfig, "replay": ReplayConfig, "logger": LoggerConfig}
+_GROUPS = {
+    "algo": AlgoConfig,
+    "collector": CollectorConfig,
+    "replay": ReplayConfig,
+    "logger": LoggerConfig,
+    "ray": RayConfig,
+}
 
 
 def field_docs(cls: type = TrainConfig, prefix: str = "") -> list[tuple[str, Any, str]]:
@@ -182,6 +198,7 @@ def validate(c: TrainConfig) -> None:
         "utd_ratio": c.utd_ratio,
         "collector.timeout_s": c.collector.timeout_s,
         "collector.batch_timeout_s": c.collector.batch_timeout_s,
+        "ray.cpus_per_worker": c.ray.cpus_per_worker,
     }
     for name, value in positive.items():
         if not value > 0:
@@ -202,8 +219,12 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(
             f"algo.batch_size: {a.batch_size} is larger than the replay buffer (replay.capacity={c.replay.capacity})"
         )
-    if c.collector.backend != "process":
-        raise ConfigError(f"collector.backend: {c.collector.backend!r} is not supported; accepted: process")
+    if c.collector.backend not in BACKENDS:
+        raise ConfigError(f"collector.backend: {c.collector.backend!r} is not supported; accepted: {', '.join(BACKENDS)}")
+    if c.collector.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ConfigError("collector.backend: ray needs Ray, an optional extra: pip install 'offpolicy[ray]'")
+    if c.ray.num_cpus < 0:
+        raise ConfigError(f"ray.num_cpus: must be >= 0, got {c.ray.num_cpus}")
     if c.collector.frames_per_batch % c.collector.envs_per_worker:
         raise ConfigError(
             f"collector.frames_per_batch: {c.collector.frames_per_batch} is not a multiple of "

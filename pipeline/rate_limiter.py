@@ -63,20 +63,27 @@ class InsertGate:
         return self._state
 
     def __call__(self) -> None:
+        while True:
+            if self.state[0] < 0:  # closing: let the worker reach the stop message first
+                time.sleep(0.5)
+                return
+            if self.try_claim():
+                return
+            time.sleep(0.002)
+
+    def try_claim(self) -> bool:
+        """Claim one batch if the limit allows it, without waiting (the Ray backend's learner
+        claims for its actors before asking them for a batch)."""
         state = self.state
         with open(self.path, "rb") as lock:
-            while True:
-                if state[0] < 0:  # closing: let the worker reach the stop message first
-                    time.sleep(0.5)
-                    return
-                fcntl.flock(lock, fcntl.LOCK_EX)
-                try:
-                    if state[1] + self.frames_per_batch <= state[0]:
-                        state[1] += self.frames_per_batch
-                        return
-                finally:
-                    fcntl.flock(lock, fcntl.LOCK_UN)
-                time.sleep(0.002)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if state[1] + self.frames_per_batch <= state[0]:
+                    state[1] += self.frames_per_batch
+                    return True
+                return False
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
     def set_limit(self, limit: int) -> None:
         self.state[0] = limit

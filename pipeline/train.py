@@ -33,8 +33,8 @@ from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
 from collectors.envs import EnvInfo, inspect_env, make_env
-from collectors.factory import make_collector, shutdown_collector
-from collectors.supervisor import WorkerFailure, check_workers, push_weights, supervised
+from collectors.factory import ProcessWorkers, make_collector
+from collectors.supervisor import WorkerFailure
 from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
@@ -90,6 +90,15 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json."""
     info = inspect_env(cfg.env)
+    if cfg.collector.backend != "ray":
+        return _train(cfg, info)
+    from collectors.ray_workers import ray_runtime
+
+    with ray_runtime(cfg.ray.address, cfg.ray.num_cpus or math.ceil(cfg.collector.workers * cfg.ray.cpus_per_worker)):
+        return _train(cfg, info)
+
+
+def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     run_dir = Path(cfg.resume or cfg.run_dir or default_run_dir(cfg))
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
@@ -112,8 +121,8 @@ def train(cfg: TrainConfig) -> dict:
     eval_env.set_seed(cfg.seed + 10_000)
     logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
 
-    workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
-    tolerance = 2 * workers * fpb
+    num_workers, fpb = cfg.collector.workers, cfg.collector.frames_per_batch
+    tolerance = 2 * num_workers * fpb
     # Workers claim whole batches: a cap that is not a multiple of a batch would admit none at the end.
     frame_cap = math.ceil(cfg.total_frames / fpb) * fpb
     limit = limiter.insert_limit(learner.updates, tolerance, frame_cap)
@@ -122,24 +131,29 @@ def train(cfg: TrainConfig) -> dict:
     shutil.rmtree(fault_dir, ignore_errors=True)
     fault_dir.mkdir()
 
-    def start_collector():
-        return make_collector(
-            cfg.env,
-            policy,
-            replay_buffer,
-            workers=workers,
-            envs_per_worker=cfg.collector.envs_per_worker,
-            frames_per_batch=fpb,
-            sync=cfg.collector.sync,
-            init_random_frames=max(0, cfg.init_random_frames - progress.frames),
-            seed=cfg.seed + progress.frames,
-            fault_dir=fault_dir,
-            non_finite=cfg.collector.non_finite,
-            timeout=cfg.collector.timeout_s,
-            pre_collect_hook=gate,
-        )
+    def start_workers():
+        shape = {
+            "workers": num_workers,
+            "envs_per_worker": cfg.collector.envs_per_worker,
+            "frames_per_batch": fpb,
+            "sync": cfg.collector.sync,
+            "init_random_frames": max(0, cfg.init_random_frames - progress.frames),
+            "seed": cfg.seed + progress.frames,
+            "non_finite": cfg.collector.non_finite,
+        }
+        if cfg.collector.backend == "ray":
+            from collectors.ray_workers import RayWorkers
 
-    collector = start_collector()
+            return RayWorkers(
+                cfg.env, policy, replay_buffer, gate, **shape,
+                batch_timeout=cfg.collector.batch_timeout_s, cpus_per_worker=cfg.ray.cpus_per_worker,
+            )
+        processes = make_collector(
+            cfg.env, policy, replay_buffer, **shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s, pre_collect_hook=gate
+        )
+        return ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
+
+    workers = start_workers()
     inserted_before = replay_buffer.frames_seen - progress.frames
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
@@ -157,7 +171,7 @@ def train(cfg: TrainConfig) -> dict:
     try:
         while progress.frames < cfg.total_frames:
             try:
-                for _ in supervised(collector, fault_dir, cfg.collector.batch_timeout_s):
+                for _ in workers.batches():
                     new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
                     fresh = written_since(replay_buffer, written)
                     written = replay_buffer.write_count
@@ -166,19 +180,19 @@ def train(cfg: TrainConfig) -> dict:
                         lags.append(policy_lag(fresh, learner.version))
                     progress.frames += new_frames
                     for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                        batch = _on_buffer(replay_buffer.sample, collector, fault_dir)
+                        batch = workers.on_buffer(replay_buffer.sample)
                         meter.add(learner.update(batch))
                         if learner.updates % cfg.publish_every == 0:
                             pushed = time.perf_counter()
-                            push_weights(collector, learner.publish(policy), fault_dir)
+                            workers.push(learner.publish(policy))
                             push_ms.append(1000 * (time.perf_counter() - pushed))
-                        check_workers(collector, fault_dir)
+                        workers.check()
                     progress.updates = learner.updates
                     # One to two batches per worker ahead. A worker has at most one batch claimed and
                     # not yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a
                     # message arrives mid-collection) and are handed back, so the gate never deadlocks.
                     inserted = replay_buffer.frames_seen - inserted_before
-                    lost = max(0, gate.claimed - inserted - workers * fpb)
+                    lost = max(0, gate.claimed - inserted - num_workers * fpb)
                     gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
                     elapsed = time.monotonic() - start
                     rates = {
@@ -200,10 +214,8 @@ def train(cfg: TrainConfig) -> dict:
                         _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
                     if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
                         progress.wall_time_s = wall_before + time.monotonic() - start
-                        _on_buffer(
-                            partial(_checkpoint, checkpointer, learner, replay_buffer, progress, inserted_before),
-                            collector,
-                            fault_dir,
+                        workers.on_buffer(
+                            partial(_checkpoint, checkpointer, learner, replay_buffer, progress, inserted_before)
                         )
                     bar.update(progress.frames - bar.n)
                     bar.set_postfix(
@@ -222,7 +234,7 @@ def train(cfg: TrainConfig) -> dict:
                     exit_code, error = 1, f"{failure}{why}"
                     break
                 learner.publish(policy)
-                collector = _restart(collector, start_collector, replay_buffer, gate, inserted_before, frame_cap)
+                workers = _restart(workers, start_workers, replay_buffer, gate, inserted_before, frame_cap)
                 restarts += 1
                 log.warning("restarted the workers (%d of %d allowed) with policy version %d",
                             restarts, cfg.collector.max_worker_restarts, learner.version)
@@ -235,7 +247,7 @@ def train(cfg: TrainConfig) -> dict:
         signal.signal(signal.SIGINT, previous_int)
         bar.close()
         gate.close()
-        shutdown_collector(collector)
+        workers.shutdown()
     # Batches in flight at the stop were inserted too: the buffer is the truth.
     progress.frames = replay_buffer.frames_seen - inserted_before
     progress.wall_time_s = wall_before + time.monotonic() - start
@@ -278,17 +290,7 @@ def train(cfg: TrainConfig) -> dict:
     return summary
 
 
-def _on_buffer(fn, collector, fault_dir: Path):
-    """``fn()``; a write lock left behind by a dead (or hung) worker is that worker's failure."""
-    try:
-        return fn()
-    except WriteLockLost as lost:
-        check_workers(collector, fault_dir)
-        pids = [proc.pid for proc in collector.procs]
-        raise WorkerFailure(pids.index(lost.pid) if lost.pid in pids else -1, f"blocked the replay buffer ({lost})") from None
-
-
-def _restart(collector, start_collector, replay_buffer, gate: InsertGate, inserted_before: int, total_frames: int):
+def _restart(workers, start_workers, replay_buffer, gate: InsertGate, inserted_before: int, total_frames: int):
     """Stop what is left of the workers, then start fresh ones (``policy`` holds the current weights).
 
     The buffer's data stay; its write lock is new (a killed worker may hold the old one), and
@@ -297,12 +299,12 @@ def _restart(collector, start_collector, replay_buffer, gate: InsertGate, insert
     worker through whatever the ratio: otherwise no batch could ever arrive.
     """
     gate.close()
-    shutdown_collector(collector, timeout=3.0)  # a hung worker is killed after 3 s, not 10
+    workers.shutdown(timeout=3.0)  # a hung worker is killed after 3 s, not 10
     replay_buffer.share(True)
     frames = replay_buffer.frames_seen - inserted_before
     gate.rebase(frames)
-    gate.set_limit(min(frames + collector.num_workers * gate.frames_per_batch, total_frames))
-    return start_collector()
+    gate.set_limit(min(frames + workers.num_workers * gate.frames_per_batch, total_frames))
+    return start_workers()
 
 
 def _quantile(values: list[float], q: float) -> float:

@@ -1,0 +1,153 @@
+"""The collectors as Ray actors (``collector.backend=ray``): TorchRL's ``RayCollector`` builds
+them, the learner drives them and extends its own replay buffer with what they return.
+
+TorchRL 0.14.1's ``RayCollector``, measured here, falls short in three ways, so only its actors
+are used and the loop over them is ours:
+
+- its iterators loop ``while collected_frames < total_frames``: with ``total_frames=-1`` (an
+  endless collector, which a rate-limited learner needs) they hand out one batch per actor and
+  stop; ``start()`` with a Ray-hosted buffer stalls the same way;
+- it waits on ``ray.wait`` without a timeout, so one hung actor blocks the learner forever;
+- after ``ray.shutdown()``, its ``__del__`` starts a new local Ray instance (Ray's auto-connect),
+  which hung the exit of the process here: ``RAY_ENABLE_AUTO_CONNECT=0`` turns that off.
+
+One ``next()`` per actor is in flight at a time, claimed from the same insert gate that the
+process workers use, so the rate limiter and ``total_frames`` bound the actors as they bound the
+processes. Weights travel through Ray's object store: one ``ray.put`` per push, applied by each
+actor between two batches, never waited on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+import warnings
+
+os.environ.setdefault("RAY_ENABLE_AUTO_CONNECT", "0")
+
+import ray  # noqa: E402
+from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError  # noqa: E402
+from torchrl.collectors.distributed import RayCollector  # noqa: E402
+
+from collectors.envs import WorkerSpec, env_factory  # noqa: E402
+from collectors.supervisor import WorkerFailure  # noqa: E402
+
+
+@contextlib.contextmanager
+def ray_runtime(address: str, num_cpus: int):
+    """Join the cluster at ``address``, or start a local one with ``num_cpus`` CPUs; shut it down
+    (or disconnect) on the way out, whatever ends the run."""
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+class RayWorkers:
+    """``workers`` actors, each a TorchRL ``Collector`` over ``envs_per_worker`` envs.
+
+    ``batches()`` yields once per batch it has inserted into ``replay_buffer``: one actor's at a
+    time, or every actor's together when ``sync``.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        policy,
+        replay_buffer,
+        gate,
+        *,
+        workers: int,
+        envs_per_worker: int,
+        frames_per_batch: int,
+        sync: bool,
+        init_random_frames: int,
+        seed: int,
+        non_finite: str,
+        batch_timeout: float,
+        cpus_per_worker: float,
+    ):
+        self.replay_buffer, self.gate, self.sync = replay_buffer, gate, sync
+        self.batch_timeout = batch_timeout
+        self.num_workers = workers
+        env_fns = [env_factory(env_id, envs_per_worker, WorkerSpec(worker, None, non_finite)) for worker in range(workers)]
+        with warnings.catch_warnings():  # about random frames in async mode: each actor takes its share
+            warnings.filterwarnings("ignore", message="async distributed data collection with init_random_frames")
+            self.collector = RayCollector(
+                env_fns,
+                policy,
+                collector_class="single",
+                frames_per_batch=frames_per_batch * (workers if sync else 1),
+                total_frames=-1,
+                init_random_frames=init_random_frames,
+                sync=sync,
+                remote_configs={"num_cpus": cpus_per_worker},
+                weight_sync_schemes={},  # weights go through push(), below
+            )
+        self.actors = list(self.collector.remote_collectors)
+        self.collector.set_seed(seed)
+        self.pending: dict = {}  # the ref of each actor's batch in flight -> (actor, time asked)
+
+    def batches(self):
+        while True:
+            self._ask()
+            if not self.pending:
+                return  # the gate admits no more: total_frames reached
+            if self.sync:
+                for batch in self._wait(len(self.pending)):
+                    self.replay_buffer.extend(batch)
+            else:
+                self.replay_buffer.extend(self._wait(1)[0])
+            yield
+
+    def _ask(self) -> None:
+        """A batch from each idle actor, as far as the gate admits."""
+        busy = {worker for worker, _ in self.pending.values()}
+        if self.sync and busy:
+            return
+        for worker, actor in enumerate(self.actors):
+            if worker not in busy and self.gate.try_claim():
+                self.pending[actor.next.remote()] = (worker, time.monotonic())
+
+    def _wait(self, count: int) -> list:
+        deadline = min(asked for _, asked in self.pending.values()) + self.batch_timeout
+        ready, _ = ray.wait(list(self.pending), num_returns=count, timeout=max(0.0, deadline - time.monotonic()))
+        if len(ready) < count:
+            late = min(self.pending.values(), key=lambda entry: entry[1])[0]
+            raise WorkerFailure(late, f"delivered no batch within {self.batch_timeout:g} s")
+        return [self._get(ref) for ref in ready]
+
+    def _get(self, ref):
+        worker, _ = self.pending.pop(ref)
+        try:
+            return ray.get(ref, timeout=self.batch_timeout)
+        except RayTaskError as err:  # the env (or the policy) raised inside the actor
+            cause = err.cause
+            fault = {"type": type(cause).__name__, "message": str(cause), "traceback": str(err)}
+            raise WorkerFailure(worker, "raised", fault) from None
+        except RayActorError as err:
+            raise WorkerFailure(worker, f"died (Ray: {str(err).splitlines()[0]})") from None
+        except GetTimeoutError:
+            raise WorkerFailure(worker, f"delivered no batch within {self.batch_timeout:g} s") from None
+
+    def push(self, weights) -> None:
+        """Hand the weights to every actor; each applies them after its current batch."""
+        weights_ref = ray.put(weights)
+        for actor in self.actors:
+            actor.update_policy_weights_.remote(weights_ref)
+
+    def check(self) -> None:
+        """A failed actor is seen at its next batch: nothing to poll in between."""
+
+    def on_buffer(self, fn):
+        return fn()  # only the learner writes the buffer
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Kill the actors (a batch in flight is dropped: it never reached the buffer)."""
+        self.pending.clear()
+        self.collector.shutdown(timeout=timeout)
