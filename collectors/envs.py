@@ -40,6 +40,20 @@ class WorkerSpec:
     parent_pid: int = 0
 
 
+@dataclass(frozen=True)
+class CollectionShape:
+    """What the workers of any backend collect: how many, over how many envs each, in batches of
+    ``frames_per_batch`` per worker, with ``init_random_frames`` uniform ones first."""
+
+    workers: int
+    envs_per_worker: int
+    frames_per_batch: int
+    sync: bool
+    init_random_frames: int
+    seed: int
+    non_finite: str = "stop"
+
+
 def make_env(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None) -> EnvBase:
     """One TorchRL env; ``num_envs`` > 1 steps a gymnasium sync vector env of that size inside it.
 

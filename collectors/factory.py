@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 
-from collectors.envs import WorkerSpec, env_factory
+from collectors.envs import CollectionShape, WorkerSpec, env_factory
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from pipeline.buffer import WriteLockLost
 
@@ -19,19 +19,13 @@ def make_collector(
     env_id: str,
     policy: TensorDictModuleBase,
     replay_buffer: ReplayBuffer,
+    shape: CollectionShape,
     *,
-    workers: int,
-    envs_per_worker: int,
-    frames_per_batch: int,
-    sync: bool,
-    init_random_frames: int,
-    seed: int,
     fault_dir: Path,
-    non_finite: str = "stop",
     timeout: float = 5.0,
     pre_collect_hook=None,
 ):
-    """``workers`` spawned processes, each stepping ``envs_per_worker`` batched envs.
+    """``shape.workers`` spawned processes, each stepping ``shape.envs_per_worker`` batched envs.
 
     Iterating the collector yields once per batch handed to the loop (every worker's, when
     ``sync``). That alone does not bound collection: an async worker whose queue slot is taken
@@ -42,24 +36,24 @@ def make_collector(
     most. Each worker's envs report faults into ``fault_dir``.
     """
     env_fns = [
-        env_factory(env_id, envs_per_worker, WorkerSpec(worker, fault_dir, non_finite, os.getpid()))
-        for worker in range(workers)
+        env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid()))
+        for worker in range(shape.workers)
     ]
     collector = Collector(
         env_fns,
         policy,
-        num_collectors=workers,
-        sync=sync,
+        num_collectors=shape.workers,
+        sync=shape.sync,
         backend="process",
-        frames_per_batch=frames_per_batch * (workers if sync else 1),
+        frames_per_batch=shape.frames_per_batch * (shape.workers if shape.sync else 1),
         total_frames=-1,
-        init_random_frames=init_random_frames,
+        init_random_frames=shape.init_random_frames,
         replay_buffer=replay_buffer,
         device="cpu",
         pre_collect_hook=pre_collect_hook,
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
     )
-    collector.set_seed(seed)
+    collector.set_seed(shape.seed)
     return collector
 
 
@@ -103,6 +97,13 @@ class ProcessWorkers:
             pids = [proc.pid for proc in self.collector.procs]
             worker = pids.index(lost.pid) if lost.pid in pids else -1
             raise WorkerFailure(worker, f"blocked the replay buffer ({lost})") from None
+
+    def kill(self) -> None:
+        """SIGKILL every worker still alive: before a restart, so that TorchRL's shutdown never
+        waits on a stopped one (a SIGTERM stays pending on a SIGSTOPped process)."""
+        for proc in self.collector.procs:
+            if not proc._closed and proc.is_alive():
+                proc.kill()
 
     def shutdown(self, timeout: float = 10.0) -> None:
         shutdown_collector(self.collector, timeout)

@@ -21,17 +21,21 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 import time
+import traceback
 import warnings
 
 os.environ.setdefault("RAY_ENABLE_AUTO_CONNECT", "0")
 
 import ray  # noqa: E402
-from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError  # noqa: E402
+from ray.exceptions import GetTimeoutError, RayActorError  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
-from collectors.envs import WorkerSpec, env_factory  # noqa: E402
+from collectors.envs import CollectionShape, WorkerSpec, env_factory  # noqa: E402
 from collectors.supervisor import WorkerFailure  # noqa: E402
+from pipeline.config import ConfigError  # noqa: E402
 
 
 @contextlib.contextmanager
@@ -39,13 +43,44 @@ def ray_runtime(address: str, num_cpus: int):
     """Join the cluster at ``address``, or start a local one with ``num_cpus`` CPUs; shut it down
     (or disconnect) on the way out, whatever ends the run."""
     if address:
-        ray.init(address=address, log_to_driver=False)
+        _check_reachable(address)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except ConnectionError as err:
+            raise ConfigError(f"ray.address: no Ray cluster reachable at {address!r} ({str(err).splitlines()[0]})") from None
     else:
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
     try:
         yield
     finally:
         ray.shutdown()
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Ray retries an unreachable ``host:port`` for minutes: a TCP connection tells at once.
+    (``auto`` fails at once by itself when no cluster runs on this machine.)"""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout).close()
+    except OSError as err:
+        raise ConfigError(f"ray.address: no Ray cluster reachable at {address!r} ({err})") from None
+
+
+class FaultReportingCollector(Collector):
+    """TorchRL's collector, returning a fault report where a batch fails instead of raising.
+
+    Ray 2.61 crashed the actor while storing the exception of a failed ``next()`` here
+    (``TypeError`` in ``store_task_errors``): the learner saw only "actor died", never the env's
+    error.
+    """
+
+    def next(self):
+        try:
+            return super().next()
+        except Exception as err:
+            return {"type": type(err).__name__, "message": str(err), "traceback": traceback.format_exc()}
 
 
 class RayWorkers:
@@ -56,41 +91,30 @@ class RayWorkers:
     """
 
     def __init__(
-        self,
-        env_id: str,
-        policy,
-        replay_buffer,
-        gate,
-        *,
-        workers: int,
-        envs_per_worker: int,
-        frames_per_batch: int,
-        sync: bool,
-        init_random_frames: int,
-        seed: int,
-        non_finite: str,
-        batch_timeout: float,
-        cpus_per_worker: float,
+        self, env_id: str, policy, replay_buffer, gate, shape: CollectionShape, *, batch_timeout: float, cpus_per_worker: float
     ):
-        self.replay_buffer, self.gate, self.sync = replay_buffer, gate, sync
+        self.replay_buffer, self.gate, self.sync = replay_buffer, gate, shape.sync
         self.batch_timeout = batch_timeout
-        self.num_workers = workers
-        env_fns = [env_factory(env_id, envs_per_worker, WorkerSpec(worker, None, non_finite)) for worker in range(workers)]
+        self.num_workers = shape.workers
+        env_fns = [
+            env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite))
+            for worker in range(shape.workers)
+        ]
         with warnings.catch_warnings():  # about random frames in async mode: each actor takes its share
             warnings.filterwarnings("ignore", message="async distributed data collection with init_random_frames")
             self.collector = RayCollector(
                 env_fns,
                 policy,
-                collector_class="single",
-                frames_per_batch=frames_per_batch * (workers if sync else 1),
+                collector_class=FaultReportingCollector,
+                frames_per_batch=shape.frames_per_batch * (shape.workers if shape.sync else 1),
                 total_frames=-1,
-                init_random_frames=init_random_frames,
-                sync=sync,
+                init_random_frames=shape.init_random_frames,
+                sync=shape.sync,
                 remote_configs={"num_cpus": cpus_per_worker},
                 weight_sync_schemes={},  # weights go through push(), below
             )
         self.actors = list(self.collector.remote_collectors)
-        self.collector.set_seed(seed)
+        self.collector.set_seed(shape.seed)
         self.pending: dict = {}  # the ref of each actor's batch in flight -> (actor, time asked)
 
     def batches(self):
@@ -125,15 +149,14 @@ class RayWorkers:
     def _get(self, ref):
         worker, _ = self.pending.pop(ref)
         try:
-            return ray.get(ref, timeout=self.batch_timeout)
-        except RayTaskError as err:  # the env (or the policy) raised inside the actor
-            cause = err.cause
-            fault = {"type": type(cause).__name__, "message": str(cause), "traceback": str(err)}
-            raise WorkerFailure(worker, "raised", fault) from None
+            batch = ray.get(ref, timeout=self.batch_timeout)
         except RayActorError as err:
             raise WorkerFailure(worker, f"died (Ray: {str(err).splitlines()[0]})") from None
         except GetTimeoutError:
             raise WorkerFailure(worker, f"delivered no batch within {self.batch_timeout:g} s") from None
+        if isinstance(batch, dict):  # the env (or the policy) raised inside the actor
+            raise WorkerFailure(worker, "raised", batch)
+        return batch
 
     def push(self, weights) -> None:
         """Hand the weights to every actor; each applies them after its current batch."""
@@ -146,6 +169,10 @@ class RayWorkers:
 
     def on_buffer(self, fn):
         return fn()  # only the learner writes the buffer
+
+    def kill(self) -> None:
+        for actor in self.actors:
+            ray.kill(actor)
 
     def shutdown(self, timeout: float = 10.0) -> None:
         """Kill the actors (a batch in flight is dropped: it never reached the buffer)."""

@@ -9,6 +9,9 @@
 4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3), with the
    weight-push latency (publish → every worker's acknowledgment) and the policy lag under load,
    and Stable-Baselines3's SAC at one update per step when it is installed (``.[bench]``).
+5. ``ray`` (with ``.[ray]``): the same SAC run with ``collector.backend=ray`` beside the process
+   backend, and the learner's data cost per update of the two Ray designs: extending its own
+   buffer with the batches the actors return, or sampling a Ray-hosted buffer they extend.
 """
 
 from __future__ import annotations
@@ -170,7 +173,7 @@ def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
 def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float, simulator: float) -> CollectionResult:
     """Frames/s the workers write into the shared buffer with SAC's exploration policy, the
     learner idle and the rate limiter open."""
-    from collectors.envs import inspect_env
+    from collectors.envs import CollectionShape, inspect_env
     from collectors.factory import make_collector, shutdown_collector
     from pipeline.buffer import make_replay_buffer
     from pipeline.builder import make_learner, make_loss, make_worker_policy
@@ -186,11 +189,8 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
         replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
         (tmp / "faults").mkdir()
         gate = InsertGate(tmp / "gate", fpb, limit=2**62)
-        collector = make_collector(
-            env_id, policy, replay_buffer, workers=workers, envs_per_worker=envs_per_worker,
-            frames_per_batch=fpb, sync=sync, init_random_frames=0, seed=0, fault_dir=tmp / "faults",
-            pre_collect_hook=gate,
-        )
+        shape = CollectionShape(workers, envs_per_worker, fpb, sync, init_random_frames=0, seed=0)
+        collector = make_collector(env_id, policy, replay_buffer, shape, fault_dir=tmp / "faults", pre_collect_hook=gate)
         try:
             batches = iter(collector)
             for _ in range(2 * workers):  # start-up: spawn, env construction, first rollouts
@@ -205,7 +205,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers))
 
 
-def bench_end_to_end(env_id: str, frames: int, learner_rate: float) -> dict:
+def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
     """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate."""
     from pipeline.config import compose
     from pipeline.train import train
@@ -214,12 +214,63 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float) -> dict:
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
+            f"collector.backend={backend}",
         ])
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean")
-    result = {"env": env_id, "frames": frames, **{k: summary[k] for k in keys}, "learner_only_updates_per_s": learner_rate}
+    result = {"env": env_id, "backend": backend, "frames": frames, **{k: summary[k] for k in keys},
+              "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
     return result
+
+
+def bench_ray_buffers(env_id: str, batches: int = 20, samples: int = 200) -> dict:
+    """Milliseconds of the learner's time per update at UTD 1 (200-frame batches), for the two
+    ways Ray actors can feed it: fetch each batch and extend a local buffer, then sample it; or
+    sample a Ray-hosted buffer (TorchRL's ``service_backend="ray"``) that the actors extend."""
+    from functools import partial
+
+    import ray
+    from torchrl.collectors.distributed import RayCollector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from collectors.envs import env_factory
+    from pipeline.buffer import make_replay_buffer
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        collector = RayCollector([env_factory(env_id)] * 2, None, collector_class="single", frames_per_batch=200,
+                                 total_frames=-1, remote_configs={"num_cpus": 1}, weight_sync_schemes={})
+        hosted = ReplayBuffer(storage=partial(LazyTensorStorage, 100_000), batch_size=256, service_backend="ray",
+                              service_backend_options={"remote_config": {"num_cpus": 0}})
+        with tempfile.TemporaryDirectory() as tmp:
+            local = make_replay_buffer(100_000, 256, Path(tmp) / "buffer")
+            fetch = []
+            for i in range(batches):
+                ref = collector.remote_collectors[i % 2].next.remote()
+                ray.wait([ref])  # collected: from here on, the learner's time
+                start = time.perf_counter()
+                batch = ray.get(ref)
+                local.extend(batch)
+                fetch.append(time.perf_counter() - start)
+                hosted.extend(batch)  # what an actor would do, off the learner's time
+            local_sample = _median_time(local.sample, samples)
+            hosted_sample = _median_time(hosted.sample, samples)
+        collector.shutdown()
+    finally:
+        ray.shutdown()
+    local_ms = 1000 * (statistics.median(fetch) / 200 + local_sample)
+    return {"local_ms_per_update": local_ms, "hosted_ms_per_update": 1000 * hosted_sample,
+            "local_fetch_extend_ms_per_batch": 1000 * statistics.median(fetch), "local_sample_ms": 1000 * local_sample}
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def bench_sb3(env_id: str, steps: int) -> float | None:
@@ -280,7 +331,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--batch-sizes", default=None, help="comma-separated (default 256,1024; --quick 256)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
-    parser.add_argument("--parts", default="simulator,collection,learner,end_to_end")
+    parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
+                        help="comma-separated; also ray (the Ray backend, needs .[ray])")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
@@ -326,6 +378,21 @@ def main(argv: list[str]) -> int:
             f"{rate:.1f}; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
             f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
             + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3 else "Stable-Baselines3 not installed")
+        )
+    if "ray" in parts:
+        rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
+        frames = 1500 if args.quick else 4000
+        e2e = report.get("end_to_end") or bench_end_to_end(args.env, frames, rate)
+        ray_e2e = bench_end_to_end(args.env, frames, rate, backend="ray")
+        report["ray"] = ray = {"process": e2e, "ray": ray_e2e, "buffers": bench_ray_buffers(args.env)}
+        b = ray["buffers"]
+        sections.append(
+            f"Ray backend (SAC, {args.env}, UTD 1, {frames} frames, local Ray with 2 CPUs): "
+            f"{ray_e2e['env_frames_per_s']:.1f} frames/s against {e2e['env_frames_per_s']:.1f} with processes "
+            f"({ray_e2e['env_frames_per_s'] / e2e['env_frames_per_s']:.2f}×); policy lag {ray_e2e['policy_lag_mean']:.2f} "
+            f"versions. Learner's data cost per update: local buffer {b['local_ms_per_update']:.2f} ms "
+            f"(fetch + extend {b['local_fetch_extend_ms_per_batch']:.1f} ms per batch, sample {b['local_sample_ms']:.2f} ms), "
+            f"Ray-hosted buffer {b['hosted_ms_per_update']:.2f} ms"
         )
     text = "\n\n".join(sections)
     print(text)

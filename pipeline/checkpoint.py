@@ -42,7 +42,8 @@ class Checkpointer:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         torch.save({**state, "rng": rng_state()}, tmp / "state.pt")
-        replay_buffer.dumps(tmp / "buffer")
+        if len(replay_buffer):  # an empty storage is not initialized yet: TorchRL cannot dump it
+            replay_buffer.dumps(tmp / "buffer")
         (tmp / MARKER).write_text(str(frames))
         _fsync_dir(tmp)
         if final.exists():

@@ -65,9 +65,9 @@ def _train(overrides: list[str]) -> int:
         else:
             cfg = compose(overrides)
         inspect_env(cfg.env)
+        summary = train(cfg)
     except (ConfigError, EnvError) as err:
         return _fail(str(err))
-    summary = train(cfg)
     print(json.dumps({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
     print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
     if summary["error"]:

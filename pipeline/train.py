@@ -32,7 +32,7 @@ from omegaconf import OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
-from collectors.envs import EnvInfo, inspect_env, make_env
+from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
 from collectors.factory import ProcessWorkers, make_collector
 from collectors.supervisor import WorkerFailure
 from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer, written_since
@@ -132,24 +132,21 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     fault_dir.mkdir()
 
     def start_workers():
-        shape = {
-            "workers": num_workers,
-            "envs_per_worker": cfg.collector.envs_per_worker,
-            "frames_per_batch": fpb,
-            "sync": cfg.collector.sync,
-            "init_random_frames": max(0, cfg.init_random_frames - progress.frames),
-            "seed": cfg.seed + progress.frames,
-            "non_finite": cfg.collector.non_finite,
-        }
+        shape = CollectionShape(
+            num_workers, cfg.collector.envs_per_worker, fpb, cfg.collector.sync,
+            init_random_frames=max(0, cfg.init_random_frames - progress.frames),
+            seed=cfg.seed + progress.frames,
+            non_finite=cfg.collector.non_finite,
+        )
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers
 
             return RayWorkers(
-                cfg.env, policy, replay_buffer, gate, **shape,
+                cfg.env, policy, replay_buffer, gate, shape,
                 batch_timeout=cfg.collector.batch_timeout_s, cpus_per_worker=cfg.ray.cpus_per_worker,
             )
         processes = make_collector(
-            cfg.env, policy, replay_buffer, **shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s, pre_collect_hook=gate
+            cfg.env, policy, replay_buffer, shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s, pre_collect_hook=gate
         )
         return ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
 
@@ -299,7 +296,8 @@ def _restart(workers, start_workers, replay_buffer, gate: InsertGate, inserted_b
     worker through whatever the ratio: otherwise no batch could ever arrive.
     """
     gate.close()
-    workers.shutdown(timeout=3.0)  # a hung worker is killed after 3 s, not 10
+    workers.kill()
+    workers.shutdown(timeout=3.0)
     replay_buffer.share(True)
     frames = replay_buffer.frames_seen - inserted_before
     gate.rebase(frames)
@@ -366,7 +364,8 @@ def _restore(checkpointer: Checkpointer, learner, replay_buffer, policy) -> Prog
         raise FileNotFoundError(f"resume: no complete checkpoint under {checkpointer.root}")
     state = load_state(path)
     learner.load_state_dict(state["learner"])
-    replay_buffer.loads(path / "buffer")
+    if (path / "buffer").exists():  # absent when the run stopped before its first batch
+        replay_buffer.loads(path / "buffer")
     set_rng_state(state["rng"])
     learner.publish(policy)
     progress = Progress(**state["progress"])

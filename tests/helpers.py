@@ -40,6 +40,15 @@ def claimed_frames(run_dir: Path) -> int:
     return int(np.fromfile(gate, dtype=np.int64)[1]) if gate.exists() and gate.stat().st_size == 16 else 0
 
 
+def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while claimed_frames(run_dir) < frames and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        raise AssertionError(f"the run ended early: {stderr_of(proc)[-3000:]}")
+    assert claimed_frames(run_dir) >= frames, "the run did not get going"
+
+
 def launch(run_dir: Path, *overrides: str, env: dict | None = None) -> subprocess.Popen:
     """``python -m pipeline train`` in its own session (so a test can signal its group).
 

@@ -62,14 +62,17 @@ def scalars(run_dir: Path) -> set[str]:
 
 
 @pytest.mark.parametrize(
-    "algo, sync, extra",
-    [("sac", False, []), ("td3", True, []), ("ddpg", False, ["algo.ou_noise=true", "collector.envs_per_worker=2"])],
+    "algo, sync, total, extra",
+    [("sac", False, 1200, []), ("td3", True, 1200, []),
+     # Workers claim whole batches: 1100 (not a multiple of 200) once admitted none past 1000 and hung.
+     ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2"])],
 )
-def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, extra):
-    summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", "total_frames=1200", "eval_every=600", *extra)
+def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, total, extra):
+    summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", f"total_frames={total}", "eval_every=600", *extra)
     run_dir = Path(summary["run_dir"])
     assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
-    assert summary["frames"] == 1200, "the gate stops the workers at total_frames"
+    assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
+    assert total <= summary["frames"] <= 1200, "the gate stops the workers at total_frames, in whole batches"
     assert summary["updates"] >= 700, "learning must start after init_random_frames"
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["buffer_size"] == summary["frames"]
@@ -141,11 +144,3 @@ def test_sac_learns_pendulum_quickly(tmp_path):
     """The default suite's learning check: a uniform random policy scores about −1200."""
     summary = run(tmp_path, "algo.width=128", "total_frames=6000", "init_random_frames=1000", "eval_every=6000", "eval_episodes=5")
     assert summary["eval_return_mean"] > -900, summary
-
-
-def test_total_frames_not_a_multiple_of_the_batch_ends_the_run(tmp_path):
-    """Workers claim whole batches: the last one may pass total_frames, but must be admitted
-    (a cap at exactly 1100 admitted no batch past 1000 and the run hung)."""
-    summary = run(tmp_path, "total_frames=1100", "eval_every=100000")
-    assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
-    assert 1100 <= summary["frames"] <= 1200

@@ -20,11 +20,13 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError
-from helpers import children, claimed_frames, finish, launch, run, shm_entries, stderr_of, workers_of
+from helpers import children, claimed_frames, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state
 
-SHORT = ["total_frames=1600", "eval_every=100000"]
+#: Faults, not learning, are under test: a quarter of the updates, weights pushed every 25.
+LIGHT = ["utd_ratio=0.25", "publish_every=25"]
+SHORT = ["total_frames=1600", "eval_every=100000", *LIGHT]
 
 
 def summary_of(run_dir: Path) -> dict:
@@ -140,19 +142,10 @@ def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
     assert time.monotonic() - start < 2
 
 
-def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
-    while claimed_frames(run_dir) < frames and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    if proc.poll() is not None:
-        raise AssertionError(f"the run ended early: {stderr_of(proc)[-3000:]}")
-    assert claimed_frames(run_dir) >= frames, "the run did not get going"
-
-
 def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5) -> dict:
     """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
     run_dir, shm = tmp_path / "run", shm_entries()
-    proc = launch(run_dir, f"total_frames={total}", "eval_every=100000")
+    proc = launch(run_dir, f"total_frames={total}", "eval_every=100000", *LIGHT)
     try:
         wait_for_claims(run_dir, kill_at, proc)
         victim = random.choice(workers_of(proc))
@@ -201,7 +194,7 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     counters, buffer and learner state in step."""
     run_dir = tmp_path / "run"
     checkpoints = run_dir / "checkpoints"
-    proc = launch(run_dir, "total_frames=100000", "checkpoint_every=600", "eval_every=100000")
+    proc = launch(run_dir, "total_frames=100000", "checkpoint_every=600", "eval_every=100000", *LIGHT)
     try:
         wait_for_claims(run_dir, 800, proc)
         deadline = time.monotonic() + 120
@@ -231,7 +224,11 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     assert not any(checkpoints.glob(".tmp-*")), "the half-written checkpoint is cleaned up"
 
 
-@pytest.mark.parametrize("sig, group, code", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130), (signal.SIGINT, False, 130)])
+@pytest.mark.parametrize(
+    "sig, group, code",
+    [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130),
+     pytest.param(signal.SIGINT, False, 130, marks=pytest.mark.slow)],  # the group's Ctrl-C covers the handler
+)
 def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code):
     run_dir, shm = tmp_path / "run", shm_entries()
     proc = launch(run_dir, "total_frames=100000")
@@ -289,7 +286,7 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
     """TorchRL waits forever for a batch from live but stopped workers; the learner gives up
     after collector.batch_timeout_s and restarts them."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, "total_frames=1200", "eval_every=100000", "init_random_frames=1000",
+    proc = launch(run_dir, "total_frames=1200", "eval_every=100000", "init_random_frames=1000", *LIGHT,
                   "collector.batch_timeout_s=5")
     try:
         wait_for_claims(run_dir, 400, proc)  # still in the random warm-up: no weight push to time out
