@@ -85,6 +85,38 @@ def test_signals_shut_the_ray_workers_and_the_local_cluster_down(tmp_path, sig, 
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+@pytest.mark.slow
+def test_sigkill_of_the_learner_leaves_no_ray_process_within_90s(tmp_path):
+    """Ray ends the actors, the raylet and GCS with their driver at once; its dashboard and
+    runtime-env agents wait out a GCS timeout first (measured: about 60 s)."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, *RAY, "total_frames=100000")
+    try:
+        wait_for_claims(run_dir, 800, proc, timeout=180)
+        ray_procs = ray_processes(proc)
+        actors = actors_of(proc)
+        proc.kill()
+        proc.wait(10)
+        assert_all_gone(actors, timeout=10)
+        assert_all_gone(ray_procs, timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_sync_ray_workers_with_batched_envs_train(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, *RAY, "total_frames=1600", "collector.sync=true", "collector.envs_per_worker=2")
+    try:
+        finish(proc, 240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 1600 == summary["buffer_size"] and summary["updates"] >= 1600 - 400 - 2 * 2 * 200, summary
+
+
 def test_nan_from_an_env_in_an_actor_stops_the_run_naming_it(tmp_path):
     run_dir = tmp_path / "run"
     proc = launch(run_dir, *RAY, "env=fault_envs:NaNRewardPendulum-v0", "total_frames=1600", env={"FAULT_STEP": "150"})
