@@ -115,7 +115,7 @@ class RayWorkers:
             )
         self.actors = list(self.collector.remote_collectors)
         self.collector.set_seed(shape.seed)
-        self.pending: dict = {}  # the ref of each actor's batch in flight -> (actor, time asked)
+        self.pending: dict = {}  # the ref of each batch in flight -> (its worker, when it was asked for)
 
     def batches(self):
         while True:
