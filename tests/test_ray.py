@@ -1,6 +1,7 @@
-"""collector.backend=ray on a local Ray cluster with 2 CPUs: training, a killed actor, signals,
-a NaN from an env, and the TorchRL defect the backend works around. Each run is a subprocess,
-so that every Ray process it started can be checked for afterwards."""
+"""collector.backend=ray on a local Ray cluster with 2 CPUs: training, a killed actor, a NaN from
+an env, and the TorchRL defect the backend works around (Ctrl-C and SIGTERM: in
+test_reliability.py, with the process backend's). Each run is a subprocess, so that every Ray
+process it started can be checked for afterwards."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import psutil
 import pytest
 import torch
 
-from helpers import finish, launch, shm_entries, stderr_of, wait_for_claims, workers_of
+from helpers import finish, launch, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import make_replay_buffer
 from pipeline.config import ConfigError, compose
 
@@ -63,26 +64,6 @@ def test_sac_trains_on_ray_and_survives_a_killed_actor(tmp_path):
     # An actor applies new weights between two 200-frame batches: 4 publications apart here.
     assert len(torch.unique(versions)) > 5 and versions.max() > summary["policy_version"] / 2, torch.unique(versions)
     assert_all_gone(ray_procs, timeout=10)
-
-
-@pytest.mark.parametrize("sig, group, code", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130)])
-def test_signals_shut_the_ray_workers_and_the_local_cluster_down(tmp_path, sig, group, code):
-    run_dir, shm = tmp_path / "run", shm_entries()
-    proc = launch(run_dir, *RAY, "total_frames=100000")
-    try:
-        wait_for_claims(run_dir, 800, proc, timeout=180)
-        ray_procs = ray_processes(proc)
-        assert len(actors_of(proc)) == 2
-        start = time.monotonic()
-        os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
-        assert proc.wait(timeout=30) == code, stderr_of(proc)[-2000:]
-        assert time.monotonic() - start < 10
-        assert_all_gone(ray_procs, timeout=10)
-        assert json.loads((run_dir / "summary.json").read_text())["exit_code"] == code
-        assert shm_entries() <= shm, shm_entries() - shm
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ NaN from an env, bad actions, a lock left by a dead worker. Each run has a hard 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import multiprocessing
 import os
@@ -224,17 +225,24 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     assert not any(checkpoints.glob(".tmp-*")), "the half-written checkpoint is cleaned up"
 
 
+NEEDS_RAY = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="the .[ray] extra is not installed")
+
+
 @pytest.mark.parametrize(
-    "sig, group, code",
-    [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130),
-     pytest.param(signal.SIGINT, False, 130, marks=pytest.mark.slow)],  # the group's Ctrl-C covers the handler
+    "sig, group, code, backend",
+    [(signal.SIGTERM, False, 143, "process"), (signal.SIGINT, True, 130, "process"),
+     pytest.param(signal.SIGINT, False, 130, "process", marks=pytest.mark.slow),  # the group's Ctrl-C covers the handler
+     # With Ray, what must be left is also the local cluster: GCS, raylet, agents and actors.
+     pytest.param(signal.SIGTERM, False, 143, "ray", marks=NEEDS_RAY),
+     pytest.param(signal.SIGINT, True, 130, "ray", marks=NEEDS_RAY)],
 )
-def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code):
+def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code, backend):
     run_dir, shm = tmp_path / "run", shm_entries()
-    proc = launch(run_dir, "total_frames=100000")
+    proc = launch(run_dir, "total_frames=100000", f"collector.backend={backend}", "ray.num_cpus=2")
     try:
-        wait_for_claims(run_dir, 1200, proc)  # past init_random_frames=400: workers up, updates running
+        wait_for_claims(run_dir, 1200, proc, timeout=180)  # past init_random_frames=400: workers up, updates running
         descendants = workers_of(proc)
+        assert len(descendants) >= 2
         start = time.monotonic()
         os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
         assert proc.wait(timeout=30) == code, stderr_of(proc)[-2000:]
