@@ -240,7 +240,7 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
     run_dir, shm = tmp_path / "run", shm_entries()
     proc = launch(run_dir, "total_frames=100000", f"collector.backend={backend}", "ray.num_cpus=2")
     try:
-        wait_for_claims(run_dir, 1200, proc, timeout=180)  # past init_random_frames=400: workers up, updates running
+        wait_for_claims(run_dir, 800, proc, timeout=180)  # past init_random_frames=400: workers up, updates running
         descendants = workers_of(proc)
         assert len(descendants) >= 2
         start = time.monotonic()
