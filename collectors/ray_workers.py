@@ -68,6 +68,16 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
         raise ConfigError(f"ray.address: no Ray cluster reachable at {address!r} ({err})") from None
 
 
+def _check_cpus(workers: int, cpus_per_worker: float) -> None:
+    """Ray leaves an actor it cannot place pending forever: say so before asking for it."""
+    total = ray.cluster_resources().get("CPU", 0.0)
+    if workers * cpus_per_worker > total:
+        raise ConfigError(
+            f"ray.cpus_per_worker: {workers} actors × {cpus_per_worker:g} CPUs need {workers * cpus_per_worker:g}, "
+            f"the Ray cluster has {total:g} (collector.workers, ray.num_cpus)"
+        )
+
+
 class FaultReportingCollector(Collector):
     """TorchRL's collector, returning a fault report where a batch fails instead of raising.
 
@@ -96,6 +106,7 @@ class RayWorkers:
         self.replay_buffer, self.gate, self.sync = replay_buffer, gate, shape.sync
         self.batch_timeout = batch_timeout
         self.num_workers = shape.workers
+        _check_cpus(shape.workers, cpus_per_worker)
         env_fns = [
             env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite))
             for worker in range(shape.workers)
@@ -114,8 +125,17 @@ class RayWorkers:
                 weight_sync_schemes={},  # weights go through push(), below
             )
         self.actors = list(self.collector.remote_collectors)
-        self.collector.set_seed(shape.seed)
+        self._seed(shape.seed)
         self.pending: dict = {}  # the ref of each batch in flight -> (its worker, when it was asked for)
+
+    def _seed(self, seed: int) -> None:
+        """``RayCollector.set_seed``, each actor seeded after the previous one, as TorchRL does,
+        with a bounded wait: an actor Ray cannot place would otherwise block here forever."""
+        for worker, actor in enumerate(self.actors):
+            ref = actor.set_seed.remote(seed)
+            if not ray.wait([ref], timeout=self.batch_timeout)[0]:
+                raise WorkerFailure(worker, f"did not start within {self.batch_timeout:g} s")
+            seed = self._fetch(worker, ref)
 
     def batches(self):
         while True:
@@ -148,15 +168,18 @@ class RayWorkers:
 
     def _get(self, ref):
         worker, _ = self.pending.pop(ref)
-        try:
-            batch = ray.get(ref, timeout=self.batch_timeout)
-        except RayActorError as err:
-            raise WorkerFailure(worker, f"died (Ray: {str(err).splitlines()[0]})") from None
-        except GetTimeoutError:
-            raise WorkerFailure(worker, f"delivered no batch within {self.batch_timeout:g} s") from None
+        batch = self._fetch(worker, ref)
         if isinstance(batch, dict):  # the env (or the policy) raised inside the actor
             raise WorkerFailure(worker, "raised", batch)
         return batch
+
+    def _fetch(self, worker: int, ref):
+        try:
+            return ray.get(ref, timeout=self.batch_timeout)
+        except RayActorError as err:
+            raise WorkerFailure(worker, f"died (Ray: {str(err).splitlines()[0]})") from None
+        except GetTimeoutError:
+            raise WorkerFailure(worker, f"answered nothing within {self.batch_timeout:g} s") from None
 
     def push(self, weights) -> None:
         """Hand the weights to every actor; each applies them after its current batch."""

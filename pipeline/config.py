@@ -158,7 +158,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
 def _plain(overrides: list[str]) -> list[str]:
     """On resume the groups are already resolved: ``algo=td3`` makes no sense there."""
     for o in overrides:
-        if o.split("=", 1)[0] in ("algo", "collector", "replay", "logger"):
+        if o.split("=", 1)[0] in ("algo", "collector", "replay", "logger", "ray"):
             raise ConfigError(f"{o.split('=', 1)[0]}: a resumed run keeps its configuration group")
     return overrides
 

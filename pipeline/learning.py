@@ -3,7 +3,8 @@
 The grid, the frames per env, the targets and the published references are in
 ``configs/learning.yaml``. Each run is an ordinary ``offpolicy train`` job under
 ``OUT/<env>/<algo>-seed<seed>``; a run whose summary.json says it finished is not trained
-again, so an interrupted benchmark continues where it stopped. Results: ``OUT/results.json``,
+again, and a run that was interrupted resumes from its checkpoint, so an interrupted benchmark
+continues where it stopped. Ctrl-C or SIGTERM stop the whole grid. Results: ``OUT/results.json``,
 ``OUT/table.md`` and ``OUT/curves-<env>.png`` (deterministic evaluation returns over frames).
 """
 
@@ -22,6 +23,7 @@ from pipeline.config import CONFIG_DIR, ConfigError, compose
 
 log = logging.getLogger("offpolicy")
 ALGOS = ("sac", "td3", "ddpg")
+INTERRUPTED = (130, 143)  # Ctrl-C, SIGTERM
 
 
 def main(argv: list[str]) -> int:
@@ -49,7 +51,10 @@ def main(argv: list[str]) -> int:
             for seed in seeds:
                 run_dir = out / env / f"{algo}-seed{seed}"
                 if not args.report_only and not _finished(run_dir, frames):
-                    _train(env, algo, seed, frames, run_dir, [*spec["overrides"], *args.overrides])
+                    code = _train(env, algo, seed, frames, run_dir, [*spec["overrides"], *args.overrides])
+                    if code in INTERRUPTED:
+                        log.warning("learning benchmark stopped at %s (exit %d); run it again to continue", run_dir, code)
+                        return code
                 if _finished(run_dir, frames):
                     results.append(_result(run_dir, env, algo, seed, spec["targets"].get(algo)))
     out.mkdir(parents=True, exist_ok=True)
@@ -70,19 +75,24 @@ def _finished(run_dir: Path, frames: int) -> bool:
     return summary["exit_code"] == 0 and summary["frames"] >= frames
 
 
-def _train(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> None:
+def _train(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> int:
+    """One run, resumed from its latest checkpoint when an earlier attempt was interrupted; its exit code."""
+    from pipeline.checkpoint import Checkpointer
     from pipeline.train import train
 
     try:
-        cfg = compose([
-            f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
-            f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
-            f"checkpoint_every={frames}", "logger.progress=false", *overrides,
-        ])
+        if Checkpointer(run_dir / "checkpoints").latest() is not None:
+            cfg = compose([f"resume={run_dir}", f"total_frames={frames}"], base=run_dir / "config.yaml")
+        else:
+            cfg = compose([
+                f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
+                f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
+                f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
+            ])
     except ConfigError as err:
         raise SystemExit(f"offpolicy learning: error: {err}") from None
     log.info("learning benchmark: %s %s seed %d, %d frames -> %s", env, algo, seed, frames, run_dir)
-    train(cfg)
+    return train(cfg)["exit_code"]
 
 
 def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:

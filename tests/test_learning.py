@@ -50,6 +50,23 @@ def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path,
     mtime = (out / "Pendulum-v1" / "td3-seed0" / "summary.json").stat().st_mtime
     assert main(argv) == 0
     assert (out / "Pendulum-v1" / "td3-seed0" / "summary.json").stat().st_mtime == mtime
+    # A run that was interrupted resumes from its checkpoint (here: already at its frames).
+    summary_path = out / "Pendulum-v1" / "td3-seed0" / "summary.json"
+    summary_path.write_text(json.dumps({**json.loads(summary_path.read_text()), "exit_code": 143}))
+    assert main(argv) == 0
+    resumed = json.loads(summary_path.read_text())
+    assert resumed["exit_code"] == 0 and resumed["frames"] == 1000 == resumed["buffer_size"]
+
+
+def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch):
+    import pipeline.train
+
+    calls = []
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": 130})
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "1000",
+            "--out", str(tmp_path / "learning")]
+    assert main(argv) == 130
+    assert calls == [0], "Ctrl-C in one run must not start the next"
 
 
 @pytest.mark.slow

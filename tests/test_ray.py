@@ -161,3 +161,11 @@ def test_no_cluster_at_the_address_is_one_line(tmp_path):
     lines = [line for line in stderr_of(proc).splitlines() if line.strip()]
     assert lines[-1].startswith("offpolicy: error: ray.address: no Ray cluster reachable at '127.0.0.1:1'"), lines[-5:]
     assert "Traceback" not in stderr_of(proc)
+
+
+def test_more_actors_than_the_cluster_has_cpus_is_one_line(tmp_path):
+    """Ray would leave the second actor pending forever (and TorchRL's set_seed wait with it)."""
+    proc = launch(tmp_path / "run", "collector.backend=ray", "ray.num_cpus=1")
+    assert proc.wait(120) == 2
+    last = [line for line in stderr_of(proc).splitlines() if line.strip()][-1]
+    assert last.startswith("offpolicy: error: ray.cpus_per_worker: 2 actors × 1 CPUs need 2, the Ray cluster has 1"), last
