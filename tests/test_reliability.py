@@ -52,6 +52,7 @@ def test_env_raising_in_one_worker_is_restarted_and_the_run_finishes(tmp_path, m
     assert not children()
 
 
+@pytest.mark.slow  # the default suite's 10 minutes; the restart path itself is in the tests above
 def test_repeated_failures_stop_after_max_worker_restarts_with_a_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setenv("FAULT_STEP", "250")  # every env instance, every time: restarts cannot help
     summary = run(tmp_path, "env=fault_envs:RaisingPendulum-v0", "collector.max_worker_restarts=1", *SHORT)
@@ -233,7 +234,7 @@ NEEDS_RAY = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="
     [(signal.SIGTERM, False, 143, "process"), (signal.SIGINT, True, 130, "process"),
      pytest.param(signal.SIGINT, False, 130, "process", marks=pytest.mark.slow),  # the group's Ctrl-C covers the handler
      # With Ray, what must be left is also the local cluster: GCS, raylet, agents and actors.
-     pytest.param(signal.SIGTERM, False, 143, "ray", marks=NEEDS_RAY),
+     pytest.param(signal.SIGTERM, False, 143, "ray", marks=[NEEDS_RAY, pytest.mark.slow]),  # the handler is the process case's
      pytest.param(signal.SIGINT, True, 130, "ray", marks=NEEDS_RAY)],
 )
 def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code, backend):
@@ -290,6 +291,7 @@ def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_p
     assert rss1 < 1.10 * rss0 and fds1 <= fds0 + 2 and threads1 <= threads0 + 2, samples
 
 
+@pytest.mark.slow  # the default suite's 10 minutes; one hung worker is in the default suite
 def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
     """TorchRL waits forever for a batch from live but stopped workers; the learner gives up
     after collector.batch_timeout_s and restarts them."""
