@@ -29,7 +29,7 @@ import warnings
 os.environ.setdefault("RAY_ENABLE_AUTO_CONNECT", "0")
 
 import ray  # noqa: E402
-from ray.exceptions import GetTimeoutError, RayActorError  # noqa: E402
+from ray.exceptions import RayActorError  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
@@ -174,12 +174,11 @@ class RayWorkers:
         return batch
 
     def _fetch(self, worker: int, ref):
+        """The value of a ref ``ray.wait`` found ready: at once, or the actor's death."""
         try:
-            return ray.get(ref, timeout=self.batch_timeout)
+            return ray.get(ref)
         except RayActorError as err:
             raise WorkerFailure(worker, f"died (Ray: {str(err).splitlines()[0]})") from None
-        except GetTimeoutError:
-            raise WorkerFailure(worker, f"answered nothing within {self.batch_timeout:g} s") from None
 
     def push(self, weights) -> None:
         """Hand the weights to every actor; each applies them after its current batch."""
@@ -194,6 +193,7 @@ class RayWorkers:
         return fn()  # only the learner writes the buffer
 
     def kill(self) -> None:
+        """Before a restart: the actors stop at once, whatever they are doing."""
         for actor in self.actors:
             ray.kill(actor)
 
