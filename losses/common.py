@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import torch
-from torch.func import functional_call
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from torch import Tensor
+from torch import Tensor, nn
+from torch.func import functional_call
 from torchrl.data import Bounded
+from torchrl.modules import MLP
 from torchrl.objectives import LossModule
+
+from losses.networks import StateAction
 
 #: The transition keys every loss of the family reads (DESIGN.md's plug-in contract).
 TRANSITION_KEYS = (
@@ -35,6 +39,103 @@ def find_action_spec(actor_network: TensorDictModule, action_spec: Bounded | Non
             f"Bounded spec (got {type(spec).__name__})"
         )
     return spec
+
+
+#: Parameter-free layers that are not elementwise: a leading critic dim would change what they do.
+_NOT_ELEMENTWISE = (nn.Softmax, nn.LogSoftmax, nn.Softmin, nn.Softmax2d, nn.GLU, nn.Flatten, nn.Unflatten)
+
+
+class LinearChain:
+    """An MLP (Linear layers between parameter-free ones) evaluated with plain matmuls.
+
+    E stacked critics go through one broadcast matmul per layer, without ``torch.vmap`` and
+    ``functional_call``: their dispatch was more than half of a SAC update's time at B=256 on
+    2 cores. ``of`` returns None for any other network, and the losses then take the general
+    path. The Linear weights are read from a params TensorDict, under the module's key prefix,
+    once per params object: its leaves are updated in place (optimizer, target updates,
+    ``load_state_dict``); the owning loss calls ``clear`` when ``.to()`` replaces them.
+    """
+
+    def __init__(self, layers: list[tuple[str, ...] | nn.Module]):
+        self.layers = layers
+        self._weights: dict[int, tuple[TensorDictBase, list]] = {}
+
+    def clear(self) -> None:
+        self._weights.clear()
+
+    def weights(self, params: TensorDictBase) -> list[tuple[Tensor, Tensor | None] | nn.Module]:
+        """Each layer's (weight, bias), or the parameter-free module, read from ``params``."""
+        cached = self._weights.get(id(params))
+        if cached is not None and cached[0] is params:
+            return cached[1]
+        layers = [
+            (params.get(layer + ("weight",)), params.get(layer + ("bias",), None)) if isinstance(layer, tuple) else layer
+            for layer in self.layers
+        ]
+        if not torch.compiler.is_compiling():
+            self._weights[id(params)] = (params, layers)
+        return layers
+
+    @classmethod
+    def of(cls, module: nn.Module, prefix: tuple[str, ...], num_inputs: int) -> LinearChain | None:
+        """The chain of ``module`` when it is a torchrl ``MLP``, an ``nn.Sequential`` of
+        MLPs and parameter-free layers, or our ``StateAction`` around one; else None.
+        Several inputs are concatenated, as ``MLP`` and ``StateAction`` do (a bare Sequential
+        takes one)."""
+        if type(module) is StateAction:
+            module, prefix = module.net, prefix + ("net",)
+        elif num_inputs > 1 and type(module) is not MLP:
+            return None
+        layers = _flatten(module, prefix)
+        if layers is None or not any(isinstance(layer, tuple) for layer in layers):
+            return None
+        return cls(layers)
+
+    def __call__(
+        self, params: TensorDictBase, *inputs: Tensor, detach: bool = False, index: int | slice | None = None
+    ) -> Tensor:
+        """The network's output; weights stacked as [E, out, in] give [E, B, out] from [B, in].
+        ``index`` picks critics of the stack (an int: one, unstacked)."""
+        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)
+        for layer in self.weights(params):
+            if not isinstance(layer, tuple):
+                x = layer(x)
+                continue
+            weight, bias = layer
+            if index is not None:
+                weight, bias = weight[index], None if bias is None else bias[index]
+            if detach:
+                weight, bias = weight.detach(), None if bias is None else bias.detach()
+            if weight.dim() == 2:
+                x = F.linear(x, weight, bias)
+            elif bias is None:
+                x = x @ weight.mT
+            else:  # [B, in] or [E, B, in] → [E, B, out]
+                x = torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight.mT)
+        return x
+
+
+def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...] | nn.Module] | None:
+    """The leaves of nested MLPs/Sequentials: Linear keys, or the parameter-free layers."""
+    if type(module) is MLP and module._reshape_out:
+        return None
+    layers: list[tuple[str, ...] | nn.Module] = []
+    for name, child in module.named_children():
+        key = prefix + (name,)
+        if type(child) in (MLP, nn.Sequential):
+            inner = _flatten(child, key)
+            if inner is None:
+                return None
+            layers += inner
+        elif type(child) is nn.Linear:
+            layers.append(key)
+        elif isinstance(child, _NOT_ELEMENTWISE) or any(True for _ in child.parameters()) or any(
+            True for _ in child.buffers()
+        ):
+            return None
+        else:
+            layers.append(child)
+    return layers
 
 
 class ActorCriticLoss(LossModule):
@@ -78,9 +179,17 @@ class ActorCriticLoss(LossModule):
         self._q_in_keys = list(qvalue_network.in_keys)
         self._q_param_keys = list(self.qvalue_network_params.keys(True, True))
         self._q_param_names = [".".join(k[1:]) for k in self._q_param_keys]
+        self._q_chain = LinearChain.of(qvalue_network.module, ("module",), len(self._q_in_keys))
         in_dims = (0,) + (None,) * len(self._q_in_keys)
         self._q_ensemble = torch.vmap(self._q_call, in_dims, randomness="different")
         self._checked = False
+
+    def _apply(self, fn, *args, **kwargs):
+        """``.to()``/``.cuda()`` replace the parameter tensors: forget the chains' cached ones."""
+        for chain in (getattr(self, "_q_chain", None), getattr(self, "_head", None)):
+            if isinstance(chain, LinearChain):
+                chain.clear()
+        return super()._apply(fn, *args, **kwargs)
 
     def q_values(
         self,
@@ -96,11 +205,16 @@ class ActorCriticLoss(LossModule):
         ``torch.vmap`` over ``functional_call`` evaluates them all in a single batched call.
         ``detach`` evaluates Q with frozen weights, so the actor's gradient stops at the action.
         """
+        args = tuple(action if k == "action" else src.get(k) for k in self._q_in_keys)
+        critics = self.num_qvalue_nets if critics is None else critics
+        if self._q_chain is not None and action.dim() == 2:
+            if critics == 1:
+                return self._q_chain(params, *args, detach=detach, index=0).squeeze(-1).unsqueeze(0)
+            index = slice(None, critics) if critics < self.num_qvalue_nets else None
+            return self._q_chain(params, *args, detach=detach, index=index).squeeze(-1)
         stacked = [params.get(k) for k in self._q_param_keys]
         if detach:
             stacked = [p.detach() for p in stacked]
-        args = tuple(action if k == "action" else src.get(k) for k in self._q_in_keys)
-        critics = self.num_qvalue_nets if critics is None else critics
         if critics == 1:  # no ensemble to batch: skip vmap's overhead (DDPG, TD3's actor)
             return self._q_call([p[0] for p in stacked], *args).unsqueeze(0)
         return self._q_ensemble([p[:critics] for p in stacked], *args)

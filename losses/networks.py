@@ -76,7 +76,7 @@ def make_deterministic_actor(
     return Actor(net, in_keys=["observation"], out_keys=["action"], spec=action_spec)
 
 
-class _StateAction(nn.Module):
+class StateAction(nn.Module):
     """Q(s, a) with (s, a) concatenated, as in the seed's table."""
 
     def __init__(self, net: nn.Module):
@@ -90,7 +90,7 @@ class _StateAction(nn.Module):
 def make_qvalue(obs_dim: int, act_dim: int, width: int = 256, depth: int = 2) -> ValueOperator:
     """One critic Q_φ(s, a); the losses stack it into the twin (or ensemble) critics."""
     return ValueOperator(
-        _StateAction(mlp(obs_dim + act_dim, 1, width, depth)),
+        StateAction(mlp(obs_dim + act_dim, 1, width, depth)),
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )

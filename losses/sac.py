@@ -9,13 +9,12 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torch import Tensor
-from torch.func import functional_call
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 
-from losses.common import ActorCriticLoss, stats
+from losses.common import ActorCriticLoss, LinearChain, stats
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -35,10 +34,9 @@ def tanh_normal_rsample(loc: Tensor, scale: Tensor, low: Tensor, high: Tensor) -
     return action, (log_normal - log_jacobian).sum(-1)
 
 
-def _fast_head(actor: TensorDictModule) -> list[tuple[tuple, str]] | None:
-    """The standard TorchRL actor, one TensorDictModule → (loc, scale) → TanhNormal(low, high), is
-    sampled with plain tensors (2.5 → 0.9 ms a call here); any other actor goes through its
-    distribution. Returns the (params key, parameter name) pairs of the (loc, scale) network."""
+def _fast_head(actor: TensorDictModule) -> LinearChain | None:
+    """The standard TorchRL actor, an MLP → (loc, scale) → TanhNormal(low, high), is sampled with
+    plain tensors (2.5 → 0.3 ms a call here); any other actor goes through its distribution."""
     modules = getattr(actor, "module", None)
     if not isinstance(modules, torch.nn.ModuleList) or len(modules) != 2:
         return None
@@ -51,8 +49,7 @@ def _fast_head(actor: TensorDictModule) -> list[tuple[tuple, str]] | None:
         or list(net.out_keys) != ["loc", "scale"]
     ):
         return None
-    keys = TensorDict.from_module(actor).keys(True, True)
-    return [(k, ".".join(k[3:])) for k in keys]
+    return LinearChain.of(net.module, ("module", "0", "module"), len(net.in_keys))
 
 
 class SACLoss(ActorCriticLoss):
@@ -112,11 +109,8 @@ class SACLoss(ActorCriticLoss):
                 self.actor_network
             ):
                 return rsample_and_log_prob(self.actor_network.get_dist(td))
-        head = self.actor_network.module[0]
-        params = {name: self.actor_network_params.get(key) for key, name in self._head}
-        loc, scale = functional_call(
-            head.module, params, tuple(td.get(k) for k in head.in_keys), tie_weights=False
-        )
+        in_keys = self.actor_network.module[0].in_keys
+        loc, scale = self._head(self.actor_network_params, *(td.get(k) for k in in_keys))
         return tanh_normal_rsample(loc, scale, self.action_low, self.action_high)
 
     def policy_action(self, td: TensorDictBase) -> Tensor:

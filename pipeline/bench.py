@@ -31,6 +31,7 @@ import torch
 import torchrl.objectives as trl
 from tensordict import TensorDict
 from torchrl.data import Bounded
+from torchrl.objectives import SoftUpdate
 
 from losses import DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.learner import Learner, build_loss
@@ -65,7 +66,8 @@ def synthetic_batch(batch_size: int, device: torch.device) -> TensorDict:
 
 
 #: "torchrl-sota" is TorchRL's loss stepped as TorchRL's sota-implementations step it (Adam
-#: without ``fused``); "torchrl" is TorchRL's loss through our learner (fused Adam), loss against loss.
+#: without ``fused``, TorchRL's ``SoftUpdate``); "torchrl" is TorchRL's loss through our learner
+#: (fused Adam, foreach soft update), loss against loss.
 LOSSES = {
     ("sac", "ours"): SACLoss,
     ("sac", "torchrl"): trl.SACLoss,
@@ -88,7 +90,10 @@ def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.devic
     loss = build_loss(
         LOSSES[algo, impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width), **kwargs
     )
-    return Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, fused=impl != "torchrl-sota")
+    learner = Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, fused=impl != "torchrl-sota")
+    if impl == "torchrl-sota":
+        learner.target_updater = SoftUpdate(learner.loss, tau=0.005)
+    return learner
 
 
 def bench_learners(

@@ -40,6 +40,28 @@ def build_loss(cls: type[LossModule], actor, qvalue, value=None, **kwargs) -> Lo
     return loss
 
 
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's ``SoftUpdate``, θ⁻ ← (1 − τ) θ⁻ + τ θ, as one ``torch._foreach_lerp_``.
+
+    The (target, source) tensors are gathered on the first step, not walked as TensorDicts at
+    every step (0.4 ms of a 8 ms update here). They are updated in place by the optimizer and by
+    ``load_state_dict``; build the updater after the loss has been moved to its device.
+    """
+
+    _pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
+
+    def step(self) -> None:
+        if self._pairs is None:
+            super().step()  # checks that it is initialized and that no target is in a graph
+            keys = list(self._sources.keys(True, True))
+            self._pairs = (
+                [self._targets.get(("target_" + key[0], *key[1:])).data for key in keys],
+                [self._sources.get(key).data for key in keys],
+            )
+            return
+        torch._foreach_lerp_(*self._pairs, 1 - self.eps)
+
+
 class Learner:
     """Adam over every loss parameter and a SoftUpdate of the targets.
 
@@ -61,7 +83,7 @@ class Learner:
     ):
         self.loss = loss.to(device)
         self.device = device
-        self.target_updater = SoftUpdate(loss, tau=tau)
+        self.target_updater = ForeachSoftUpdate(loss, tau=tau)
         params = [p for p in loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
         self.forward = torch.compile(loss) if compile else loss

@@ -30,6 +30,7 @@ from losses import (
     mlp,
 )
 from losses.sac import tanh_normal_rsample
+from pipeline.learner import ForeachSoftUpdate
 
 OBS, ACT, WIDTH = 3, 2, 32
 GAMMA = 0.9  # not TorchRL's default 0.99, so a gamma that is not passed through shows up
@@ -626,27 +627,29 @@ def test_fixed_alpha_does_not_move():
         ("ddpg", ["actor_network_params", "qvalue_network_params"]),
     ],
 )
-def test_soft_update_moves_targets_by_tau(kind, targets):
+@pytest.mark.parametrize("updater_class", [SoftUpdate, ForeachSoftUpdate])
+def test_soft_update_moves_targets_by_tau(kind, targets, updater_class):
     loss = _build(kind)
     names = {n.removeprefix("target_") for n, _ in loss.named_children() if n.startswith("target_")}
     assert names == set(targets)
     # TorchRL's updater copies online → target when it is built (init_), so build it first, then
     # move the targets away from the online nets.
-    updater = SoftUpdate(loss, tau=0.1)
+    updater = updater_class(loss, tau=0.1)
     torch.manual_seed(40)
     for name in targets:
         perturb(loss, name, 0.5)
-    old = {n: getattr(loss, "target_" + n).clone() for n in targets}
-    online = {n: getattr(loss, n).clone() for n in targets}
-    for n in targets:
-        assert_differs(old[n], online[n])
-    updater.step()
-    for n in targets:
-        target = getattr(loss, "target_" + n)
-        for key in old[n].keys(True, True):
-            expected = 0.9 * old[n].get(key) + 0.1 * online[n].get(key)
-            torch.testing.assert_close(target.get(key), expected, rtol=1e-6, atol=1e-7)
-            torch.testing.assert_close(getattr(loss, n).get(key), online[n].get(key), rtol=0, atol=0)
+    for _ in range(2):  # ForeachSoftUpdate gathers its tensors on the first step, reuses them after
+        old = {n: getattr(loss, "target_" + n).clone() for n in targets}
+        online = {n: getattr(loss, n).clone() for n in targets}
+        for n in targets:
+            assert_differs(old[n], online[n])
+        updater.step()
+        for n in targets:
+            target = getattr(loss, "target_" + n)
+            for key in old[n].keys(True, True):
+                expected = 0.9 * old[n].get(key) + 0.1 * online[n].get(key)
+                torch.testing.assert_close(target.get(key), expected, rtol=1e-6, atol=1e-7)
+                torch.testing.assert_close(getattr(loss, n).get(key), online[n].get(key), rtol=0, atol=0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -842,3 +845,83 @@ def test_torchrl_built_networks_plug_in():
     _assert_trains(td3, batch, {"actor", "qvalue"})
     ddpg = with_updater(DDPGLoss(copy.deepcopy(det_actor), _torchrl_q(), action_spec=spec))
     _assert_trains(ddpg, batch, {"actor", "qvalue"})
+
+
+# --------------------------------------------------------------------------------------------
+# 9. The matmul path for MLP networks equals the general (vmap / distribution) path
+# --------------------------------------------------------------------------------------------
+
+
+def _layer_norm_q() -> ValueOperator:
+    """A critic with parameters outside Linear layers: not an MLP chain, so the general path."""
+    net = MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH], norm_class=nn.LayerNorm,
+              norm_kwargs={"normalized_shape": WIDTH})
+    return ValueOperator(net, in_keys=["observation", "action"])
+
+
+@pytest.mark.parametrize("critic", ["ours", "torchrl", "layer_norm"])
+@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
+def test_critics_on_the_matmul_path_equal_the_vmap_path(kind, critic):
+    make_q = {"ours": lambda: make_qvalue(OBS, ACT, WIDTH), "torchrl": _torchrl_q, "layer_norm": _layer_norm_q}[critic]
+    torch.manual_seed(90)
+    spec = box()
+    actor = make_tanh_normal_actor(OBS, spec, WIDTH) if kind == "sac" else make_deterministic_actor(OBS, spec, WIDTH)
+    cls = {"sac": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[kind]
+    loss = with_updater(cls(actor, make_q(), action_spec=spec))
+    assert (loss._q_chain is None) == (critic == "layer_norm")
+    batch = make_batch(64)
+    action = batch["action"].clone().requires_grad_()
+    chain = loss._q_chain
+    for detach in (False, True):
+        for critics in sorted({1, loss.num_qvalue_nets}):
+            loss._q_chain = chain
+            fast = loss.q_values(loss.qvalue_network_params, batch, action, detach=detach, critics=critics)
+            loss._q_chain = None
+            general = loss.q_values(loss.qvalue_network_params, batch, action, detach=detach, critics=critics)
+            assert fast.shape == general.shape == (critics, 64)
+            torch.testing.assert_close(fast, general, rtol=1e-5, atol=1e-6)
+            assert fast.requires_grad == general.requires_grad
+            g_fast, g_general = (torch.autograd.grad(q.sum(), action)[0] for q in (fast, general))
+            torch.testing.assert_close(g_fast, g_general, rtol=1e-5, atol=1e-6)
+
+
+def test_sac_actor_matmul_path_equals_its_distribution_path():
+    torch.manual_seed(91)
+    spec = box(asymmetric=True)
+    loss = with_updater(SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)))
+    td = make_batch(64, spec=spec).select("observation")
+    with torch.no_grad(), loss.actor_network_params.to_module(loss.actor_network):
+        module_out = loss.actor_network.module[0](td.clone())
+    loc, scale = loss._head(loss.actor_network_params, td["observation"])
+    torch.testing.assert_close(loc, module_out["loc"], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(scale, module_out["scale"], rtol=1e-6, atol=1e-6)
+
+
+def test_losses_follow_their_parameters_to_a_new_dtype():
+    """``.to()`` replaces the parameter tensors; the matmul path must not keep the old ones."""
+    loss = _build("sac")
+    batch = make_batch(16)
+    loss(batch)  # the chains read (and keep) the float32 weights
+    loss = loss.double()
+    out = loss(batch.apply(lambda x: x.double() if x.is_floating_point() else x))
+    assert out["loss_qvalue"].dtype == torch.float64 and torch.isfinite(out["loss_qvalue"])
+
+
+def test_learner_target_updates_act_on_the_restored_weights():
+    """The foreach updater holds the loss's tensors: a restore must copy into them, not replace them."""
+    from pipeline.learner import Learner
+
+    batch = make_batch(32)
+    learners = [Learner(_build("sac"), lr=1e-2, tau=0.5, device=torch.device("cpu")) for _ in range(2)]
+    for learner in learners:
+        learner.update(batch)  # the updater has gathered its tensors
+    trained, restored = learners
+    for _ in range(3):
+        trained.update(batch)
+    restored.load_state_dict(copy.deepcopy(trained.state_dict()))
+    loss = restored.loss
+    before = loss.target_qvalue_network_params.clone()
+    restored.target_updater.step()
+    for key in before.keys(True, True):
+        expected = 0.5 * before.get(key) + 0.5 * trained.loss.qvalue_network_params.get(key)
+        torch.testing.assert_close(loss.target_qvalue_network_params.get(key), expected)
