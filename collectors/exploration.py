@@ -8,11 +8,15 @@ collector's ``init_random_frames``.
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
 from torchrl.data import Bounded
-from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import Actor, AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule, SafeModule, TanhNormal
 
 VERSION_KEY = "policy_version"
+_ACTOR_CLASSES = (Actor, SafeModule)
 
 
 class PolicyVersion(torch.nn.Module):
@@ -30,18 +34,76 @@ class PolicyVersion(torch.nn.Module):
         return self.version.expand(observation.shape[:-1]).clone()
 
 
+class ExplorationPolicy(TensorDictModuleBase):
+    """observation → action, policy_version, as one module over plain tensors.
+
+    SAC samples a = m + h tanh(μ + σ ε); TD3 and DDPG take clip(μ(s) + σ_rel h ε, low, high).
+    Under a deterministic exploration type, both act with their mode. This is what TorchRL's
+    composite below computes. The composite spent 2.2 s of a 6.5 s worker rollout profile
+    (32 HalfCheetah envs) in TensorDict plumbing around 0.1 s of matmuls. ``module[0]`` is the
+    actor, as in the composite, so weights load into it the same way.
+    """
+
+    def __init__(self, actor: TensorDictModule, net: nn.Module, action_spec: Bounded, stochastic: bool, noise: float):
+        super().__init__()
+        self.module = nn.ModuleList([actor, PolicyVersion()])
+        self.net, self.stochastic, self.noise = net, stochastic, noise
+        low, high = action_spec.space.low, action_spec.space.high
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+        self.register_buffer("half_range", (high - low) / 2)
+        self.in_keys, self.out_keys = ["observation"], ["action", VERSION_KEY]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        observation = td.get("observation")
+        explore = exploration_type() in (ExplorationType.RANDOM, None)
+        if self.stochastic:
+            loc, scale = self.net(observation)
+            u = loc + scale * torch.randn_like(loc) if explore else loc
+            action = (self.high + self.low) / 2 + self.half_range * torch.tanh(u)
+        else:
+            action = self.net(observation)
+            if explore:
+                noisy = action + self.noise * self.half_range * torch.randn_like(action)
+                action = torch.maximum(torch.minimum(noisy, self.high), self.low)
+        td.set("action", action)
+        td.set(VERSION_KEY, self.module[1](observation))
+        return td
+
+
+def _plain_net(actor: TensorDictModule, stochastic: bool) -> nn.Module | None:
+    """The nn.Module our builders put inside the actor: observation → (loc, scale) for SAC,
+    → μ(s) for TD3/DDPG; None for an actor of another shape."""
+    if stochastic:
+        modules = getattr(actor, "module", None)
+        if not isinstance(modules, nn.ModuleList) or len(modules) != 2:
+            return None
+        net, head = modules
+        if getattr(head, "distribution_class", None) is not TanhNormal or set(head.distribution_kwargs) - {"low", "high"}:
+            return None
+    else:
+        net = actor
+    if type(net) not in (TensorDictModule,) + _ACTOR_CLASSES or list(net.in_keys) != ["observation"]:
+        return None
+    return net.module if list(net.out_keys) == (["loc", "scale"] if stochastic else ["action"]) else None
+
+
 def exploration_policy(
     actor: TensorDictModule,
     action_spec: Bounded,
     stochastic: bool,
     noise: float = 0.1,
     ou_noise: bool = False,
-) -> TensorDictSequential:
+) -> TensorDictModuleBase:
     """actor (+ action noise for deterministic actors) + version tag.
 
-    Gaussian σ is relative to the action half-range; ``AdditiveGaussianModule`` projects the
-    noisy action back into the bounds.
+    Gaussian σ is relative to the action half-range, and the noisy action is clipped back into
+    the bounds. The builders' actors run as one ``ExplorationPolicy``. Any other actor, and OU
+    noise (state per env, reset at episode starts), run as TorchRL's composite.
     """
+    net = None if ou_noise else _plain_net(actor, stochastic)
+    if net is not None:
+        return ExplorationPolicy(actor, net, action_spec, stochastic, noise)
     modules = [actor]
     if not stochastic:
         half_range = (action_spec.space.high - action_spec.space.low) / 2

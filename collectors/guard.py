@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import signal
 import traceback
@@ -44,9 +45,11 @@ class EnvGuard(gym.Wrapper):
         self.fault_dir = fault_dir
         self.non_finite = non_finite
         space = env.action_space
+        self._shape = space.shape
         # float32 policies round the bounds: a relative slack of 1e-5 is not an out-of-bounds action.
         slack = 1e-5 * np.maximum(1.0, np.abs(space.high - space.low))
         self.low, self.high = space.low - slack, space.high + slack
+        self._bounded = bool(np.isfinite(self.low).all() and np.isfinite(self.high).all())
 
     @property
     def where(self) -> str:
@@ -59,30 +62,39 @@ class EnvGuard(gym.Wrapper):
         return obs, info
 
     def step(self, action):
+        """The env's step between checks. The checks cost one comparison per array when all is
+        well (NaN fails a bound), and the info dict is dropped: TorchRL reads none of it, and
+        merging it cost a vector env of 32 about 6% of a worker's time."""
         action = np.asarray(action)
-        if action.shape != self.action_space.shape:
-            self._fail(ActionError(f"action of shape {action.shape} from {self.where}; the env takes {self.action_space.shape}"))
+        if action.shape != self._shape or not (
+            ((action >= self.low) & (action <= self.high)).all() and (self._bounded or np.isfinite(action).all())
+        ):
+            self._reject(action)
+        obs, reward, terminated, truncated, _ = self._call(self.env.step, action)
+        self.steps += 1
+        if not (np.isfinite(obs).all() and (math.isfinite(reward) if isinstance(reward, float) else np.isfinite(reward).all())):
+            truncated = self._non_finite(obs, reward) or truncated
+        return obs, reward, terminated, truncated, {}
+
+    def _reject(self, action: np.ndarray) -> None:
+        space = self.action_space
+        if action.shape != self._shape:
+            self._fail(ActionError(f"action of shape {action.shape} from {self.where}; the env takes {self._shape}"))
         if not np.isfinite(action).all():
             self._fail(ActionError(f"non-finite action {action} from {self.where}"))
-        if (action < self.low).any() or (action > self.high).any():
+        self._fail(ActionError(f"action {action} outside the bounds [{space.low}, {space.high}] from {self.where}"))
+
+    def _non_finite(self, obs, reward) -> bool:
+        """Stop the run, or (``drop``) truncate the episode here: the buffer drops this transition."""
+        if self.non_finite == "stop":
+            key, value = ("observation", obs) if not np.isfinite(obs).all() else ("reward", reward)
             self._fail(
-                ActionError(
-                    f"action {action} outside the bounds [{self.action_space.low}, {self.action_space.high}] from {self.where}"
+                NonFiniteError(
+                    f"non-finite {key} {value} from {self.where} "
+                    f"(collector.non_finite=drop drops and counts such transitions instead)"
                 )
             )
-        obs, reward, terminated, truncated, info = self._call(self.env.step, action)
-        self.steps += 1
-        for key, value in (("observation", obs), ("reward", reward)):
-            if not np.isfinite(value).all():
-                if self.non_finite == "stop":
-                    self._fail(
-                        NonFiniteError(
-                            f"non-finite {key} {value} from {self.where} "
-                            f"(collector.non_finite=drop drops and counts such transitions instead)"
-                        )
-                    )
-                truncated = True  # the buffer drops this transition; the next one starts afresh
-        return obs, reward, terminated, truncated, info
+        return True
 
     def _call(self, fn, *args, **kwargs):
         try:

@@ -2,7 +2,9 @@
 
 1. ``simulator``: raw gymnasium steps/s of the env in one process, random actions.
 2. ``collection``: frames/s into the shared buffer with the real exploration policy, over
-   workers × envs_per_worker, sync and async; efficiency = frames/s ÷ (simulator × workers).
+   workers × envs_per_worker, sync and async; efficiency = frames/s ÷ (simulator × workers),
+   with the simulator limit measured again around each configuration: this machine's speed
+   drifts by 2-3× within minutes, so a limit taken once at the start misstates the ratio.
 3. ``learner``: updates/s through the real ``Learner.update`` (loss, one backward, fused Adam,
    SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
    in interleaved rounds (the median round is reported, so that a noisy machine biases none).
@@ -156,6 +158,7 @@ class CollectionResult:
     sync: bool
     frames_per_s: float
     efficiency: float
+    simulator_steps_per_s: float
 
 
 def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
@@ -175,9 +178,10 @@ def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
     return rate
 
 
-def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float, simulator: float) -> CollectionResult:
+def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float) -> CollectionResult:
     """Frames/s the workers write into the shared buffer with SAC's exploration policy, the
-    learner idle and the rate limiter open."""
+    learner idle and the rate limiter open; against the simulator limit measured just before
+    and just after (their mean)."""
     from collectors.envs import CollectionShape, inspect_env
     from collectors.factory import make_collector, shutdown_collector
     from pipeline.buffer import make_replay_buffer
@@ -189,6 +193,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     info = inspect_env(env_id)
     policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
     fpb = 200 * envs_per_worker
+    simulator = simulator_limit(env_id, seconds / 3)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
@@ -207,7 +212,8 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
         finally:
             gate.close()
             shutdown_collector(collector)
-    return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers))
+    simulator = (simulator + simulator_limit(env_id, seconds / 3)) / 2
+    return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator)
 
 
 def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
@@ -296,10 +302,13 @@ def collection_markdown(simulator: float, results: list[CollectionResult]) -> st
     rows = [
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
         "",
-        "| workers | envs/worker | sync | frames/s | efficiency vs simulator × workers |",
-        "|---|---|---|---|---|",
+        "| workers | envs/worker | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers |",
+        "|---|---|---|---|---|---|",
     ]
-    rows += [f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {100 * r.efficiency:.0f}% |" for r in results]
+    rows += [
+        f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} | {100 * r.efficiency:.0f}% |"
+        for r in results
+    ]
     return "\n".join(rows)
 
 
@@ -350,11 +359,11 @@ def main(argv: list[str]) -> int:
     if parts & {"simulator", "collection"}:
         report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
         if "collection" in parts:
-            grid = [(1, 1, False), (2, 1, False), (2, 1, True), (2, 8, False)]
+            grid = [(1, 1, False), (2, 1, True), (2, 32, False)]
             if not args.quick:
-                grid += [(1, 8, False), (2, 8, True), (2, 32, False)]
+                grid += [(2, 1, False), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
             for workers, envs, sync in grid:
-                collection.append(bench_collection(args.env, workers, envs, sync, 3.0 if args.quick else 8.0, simulator))
+                collection.append(bench_collection(args.env, workers, envs, sync, 3.0 if args.quick else 8.0))
             report["collection"] = [asdict(r) for r in collection]
         sections.append(collection_markdown(simulator, collection))
     results: list[LearnerResult] = []
