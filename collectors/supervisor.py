@@ -126,6 +126,16 @@ class BoundedWeightSync(SharedMemWeightSyncScheme):
         super().__init__(strategy="tensordict", sync=True)
         self.timeout = timeout
 
+    def __del__(self) -> None:
+        """Nothing: ``shutdown_collector`` shuts the learner's scheme down explicitly.
+
+        TorchRL's ``__del__`` calls ``shutdown()``, which puts "stop" into every worker's
+        instruction queue. In a worker that failed during start-up, collecting its unpickled
+        copy started a ``Queue.put`` feeder thread from inside garbage collection, and the worker
+        deadlocked instead of exiting (py-spy: ``WeightSyncScheme.__del__`` → ``shutdown`` →
+        ``Queue.put`` → ``Thread.start``), so the learner waited on its start-up message forever.
+        """
+
     def _wait_for_ack(self, worker_ids=None, timeout=None) -> None:
         if worker_ids is None:
             worker_ids = list(self._ack_queues)

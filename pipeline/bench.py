@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import tempfile
@@ -159,29 +160,56 @@ class CollectionResult:
     frames_per_s: float
     efficiency: float
     simulator_steps_per_s: float
+    worker_cpu_share: float
+    frames_per_cpu_s: float
+    simulator_steps_per_cpu_s: float
+    cpu_efficiency: float
 
 
 def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
     """Raw ``env.step`` calls per second in this process, resets included."""
+    steps, wall, _ = _simulate(env_id, seconds)
+    return steps / wall
+
+
+def _simulate(env_id: str, seconds: float) -> tuple[int, float, float]:
+    """Steps of the raw env in ``seconds``: (steps, wall seconds, CPU seconds of this process)."""
     env = gym.make(env_id)
     env.reset(seed=0)
     actions = [env.action_space.sample() for _ in range(1000)]
-    steps, start = 0, time.perf_counter()
+    steps, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         for action in actions:
             _, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 env.reset()
         steps += len(actions)
-    rate = steps / (time.perf_counter() - start)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
-    return rate
+    return steps, wall, cpu
+
+
+def _cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU seconds the processes have run (Linux ``/proc``), 0 where unreadable."""
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float) -> CollectionResult:
     """Frames/s the workers write into the shared buffer with SAC's exploration policy, the
-    learner idle and the rate limiter open; against the simulator limit measured just before
-    and just after (their mean)."""
+    learner idle and the rate limiter open.
+
+    Against the simulator limit measured just before and just after (their mean), by wall
+    clock and by CPU time. This VM's hypervisor took up to a third of each core when both were
+    busy (``top``: 33% steal), which no code can win back: per CPU second, the ratio says what
+    the pipeline's own overhead costs, and ``worker_cpu_share`` how much CPU the workers got.
+    """
     from collectors.envs import CollectionShape, inspect_env
     from collectors.factory import make_collector, shutdown_collector
     from pipeline.buffer import make_replay_buffer
@@ -193,7 +221,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     info = inspect_env(env_id)
     policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
     fpb = 200 * envs_per_worker
-    simulator = simulator_limit(env_id, seconds / 3)
+    before = _simulate(env_id, seconds / 3)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
@@ -205,15 +233,21 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
             batches = iter(collector)
             for _ in range(2 * workers):  # start-up: spawn, env construction, first rollouts
                 next(batches)
-            frames, start = replay_buffer.write_count, time.perf_counter()
+            pids = [proc.pid for proc in collector.procs]
+            frames, start, cpu = replay_buffer.write_count, time.perf_counter(), _cpu_seconds(pids)
             while time.perf_counter() - start < seconds:
                 next(batches)
-            rate = (replay_buffer.write_count - frames) / (time.perf_counter() - start)
+            wall, cpu = time.perf_counter() - start, _cpu_seconds(pids) - cpu
+            frames = replay_buffer.write_count - frames
         finally:
             gate.close()
             shutdown_collector(collector)
-    simulator = (simulator + simulator_limit(env_id, seconds / 3)) / 2
-    return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator)
+    after = _simulate(env_id, seconds / 3)
+    steps, sim_wall, sim_cpu = (x + y for x, y in zip(before, after))
+    simulator, simulator_cpu = steps / sim_wall, steps / sim_cpu
+    rate, per_cpu = frames / wall, frames / cpu if cpu else float("nan")
+    return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator,
+                            cpu / (wall * workers), per_cpu, simulator_cpu, per_cpu / simulator_cpu)
 
 
 def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
@@ -302,11 +336,14 @@ def collection_markdown(simulator: float, results: list[CollectionResult]) -> st
     rows = [
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
         "",
-        "| workers | envs/worker | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers |",
-        "|---|---|---|---|---|---|",
+        "| workers | envs/worker | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers "
+        "| CPU the workers got | frames per worker CPU s | simulator steps per CPU s | efficiency per CPU s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows += [
-        f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} | {100 * r.efficiency:.0f}% |"
+        f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} "
+        f"| {100 * r.efficiency:.0f}% | {100 * r.worker_cpu_share:.0f}% | {r.frames_per_cpu_s:.0f} "
+        f"| {r.simulator_steps_per_cpu_s:.0f} | {100 * r.cpu_efficiency:.0f}% |"
         for r in results
     ]
     return "\n".join(rows)
@@ -359,7 +396,7 @@ def main(argv: list[str]) -> int:
     if parts & {"simulator", "collection"}:
         report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
         if "collection" in parts:
-            grid = [(1, 1, False), (2, 1, True), (2, 32, False)]
+            grid = [(1, 1, False), (2, 1, True), (1, 64, False), (2, 32, False)]
             if not args.quick:
                 grid += [(2, 1, False), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
             for workers, envs, sync in grid:

@@ -18,7 +18,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     report = json.loads((tmp_path / "bench.json").read_text())
     assert report["simulator_steps_per_s"] > 1000
     assert {(r["workers"], r["envs_per_worker"], r["sync"]) for r in report["collection"]} >= {(1, 1, False), (2, 32, False)}
-    assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 for r in report["collection"])
+    assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 and 0 < r["cpu_efficiency"] for r in report["collection"])
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
