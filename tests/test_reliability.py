@@ -309,3 +309,27 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
     summary = summary_of(run_dir)
     assert summary["worker_restarts"] == 1 and summary["frames"] == 1200, summary
     assert "delivered a batch within 5 s" in summary["worker_failures"][0]["reason"]
+
+
+def test_a_collected_weight_sync_scheme_sends_nothing_to_the_workers():
+    """TorchRL's scheme stops every worker from ``__del__``. In a worker that failed during start-up,
+    that ``Queue.put`` deadlocked inside garbage collection. Ours leaves it to ``shutdown_collector``."""
+    import gc
+    from queue import Empty
+
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    from collectors.supervisor import BoundedWeightSync
+
+    ctx = multiprocessing.get_context("spawn")
+    ours_queue, theirs_queue = ctx.Queue(), ctx.Queue()
+    ours = BoundedWeightSync(1.0)
+    ours._instruction_queues = {0: ours_queue}
+    theirs = SharedMemWeightSyncScheme(strategy="tensordict", sync=True)
+    theirs._instruction_queues = {0: theirs_queue}
+    del ours, theirs
+    gc.collect()
+    with pytest.raises(ValueError, match="closed"):  # TorchRL's: "stop" sent, then the queue closed
+        theirs_queue.get(timeout=0.5)
+    with pytest.raises(Empty):  # ours: nothing sent, the queue still open
+        ours_queue.get(timeout=0.5)
