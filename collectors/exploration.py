@@ -47,7 +47,9 @@ class ExplorationPolicy(TensorDictModuleBase):
     def __init__(self, actor: TensorDictModule, net: nn.Module, action_spec: Bounded, stochastic: bool, noise: float):
         super().__init__()
         self.module = nn.ModuleList([actor, PolicyVersion()])
-        self.net, self.stochastic, self.noise = net, stochastic, noise
+        # Inside the actor already: kept unregistered, so that its weights are pushed once.
+        object.__setattr__(self, "net", net)
+        self.stochastic, self.noise = stochastic, noise
         low, high = action_spec.space.low, action_spec.space.high
         self.register_buffer("low", low.clone())
         self.register_buffer("high", high.clone())

@@ -400,7 +400,7 @@ def main(argv: list[str]) -> int:
             if not args.quick:
                 grid += [(2, 1, False), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
             for workers, envs, sync in grid:
-                collection.append(bench_collection(args.env, workers, envs, sync, 3.0 if args.quick else 8.0))
+                collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
             report["collection"] = [asdict(r) for r in collection]
         sections.append(collection_markdown(simulator, collection))
     results: list[LearnerResult] = []
@@ -420,7 +420,7 @@ def main(argv: list[str]) -> int:
         ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, "cpu")]
         rate = ours[0].updates_per_s if ours else float("nan")
         report["end_to_end"] = e2e = bench_end_to_end(args.env, 1500 if args.quick else 4000, rate)
-        sb3 = bench_sb3(args.env, 500 if args.quick else 2000)
+        sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
         e2e["sb3_sac_steps_per_s"] = sb3
         e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
         sections.append(
@@ -428,7 +428,8 @@ def main(argv: list[str]) -> int:
             f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
             f"{rate:.1f}; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
             f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
-            + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3 else "Stable-Baselines3 not installed")
+            + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
+               else "Stable-Baselines3: full runs only" if args.quick else "Stable-Baselines3 not installed")
         )
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))

@@ -25,6 +25,9 @@ def test_sac_samples_the_actors_tanh_normal():
     actor = make_tanh_normal_actor(OBS, SPEC, 32)
     policy = exploration_policy(actor, SPEC, stochastic=True)
     assert isinstance(policy, ExplorationPolicy) and policy.module[0] is actor
+    # a weight push carries each actor weight once, plus the version tag and the bounds
+    pushed = list(TensorDict.from_module(policy).keys(True, True))
+    assert len(pushed) == len(list(TensorDict.from_module(actor).keys(True, True))) + 4
     with set_exploration_type(ExplorationType.RANDOM):
         ours = policy(_obs())["action"]
         torch.manual_seed(1)
