@@ -242,12 +242,23 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
         finally:
             gate.close()
             shutdown_collector(collector)
+    settle()
     after = _simulate(env_id, seconds / 3)
     steps, sim_wall, sim_cpu = (x + y for x, y in zip(before, after))
     simulator, simulator_cpu = steps / sim_wall, steps / sim_cpu
     rate, per_cpu = frames / wall, frames / cpu if cpu else float("nan")
     return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator,
                             cpu / (wall * workers), per_cpu, simulator_cpu, per_cpu / simulator_cpu)
+
+
+def settle(seconds: float = 2.0) -> None:
+    """Wait for exited workers to be reaped, then idle: a learner measured right after a
+    collection ran at 82 updates/s, and at 122 after 5 s more (the workers' teardown)."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        child.join(timeout=10)
+    time.sleep(seconds)
 
 
 def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
@@ -396,15 +407,16 @@ def main(argv: list[str]) -> int:
     if parts & {"simulator", "collection"}:
         report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
         if "collection" in parts:
-            grid = [(1, 1, False), (2, 1, True), (1, 64, False), (2, 32, False)]
+            grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
             if not args.quick:
-                grid += [(2, 1, False), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
+                grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
             for workers, envs, sync in grid:
                 collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
             report["collection"] = [asdict(r) for r in collection]
         sections.append(collection_markdown(simulator, collection))
     results: list[LearnerResult] = []
     if parts & {"learner", "end_to_end"}:
+        settle()
         devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
         compiled = [False] if args.quick else [False, True]
         impls = ("ours", "torchrl", "torchrl-sota")
@@ -419,7 +431,7 @@ def main(argv: list[str]) -> int:
     if "end_to_end" in parts:
         ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, "cpu")]
         rate = ours[0].updates_per_s if ours else float("nan")
-        report["end_to_end"] = e2e = bench_end_to_end(args.env, 1500 if args.quick else 4000, rate)
+        report["end_to_end"] = e2e = bench_end_to_end(args.env, 1000 if args.quick else 4000, rate)
         sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
         e2e["sb3_sac_steps_per_s"] = sb3
         e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
@@ -433,7 +445,8 @@ def main(argv: list[str]) -> int:
         )
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
-        frames = 1500 if args.quick else 4000
+        frames = 1000 if args.quick else 4000
+        settle()
         e2e = report.get("end_to_end") or bench_end_to_end(args.env, frames, rate)
         ray_e2e = bench_end_to_end(args.env, frames, rate, backend="ray")
         report["ray"] = ray = {"process": e2e, "ray": ray_e2e, "buffers": bench_ray_buffers(args.env)}
