@@ -13,7 +13,9 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, exploration_type
-from torchrl.modules import Actor, AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule, SafeModule, TanhNormal
+from torchrl.modules import Actor, AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule, SafeModule
+
+from losses.sac import tanh_normal_net
 
 VERSION_KEY = "policy_version"
 _ACTOR_CLASSES = (Actor, SafeModule)
@@ -74,18 +76,10 @@ class ExplorationPolicy(TensorDictModuleBase):
 
 
 def _plain_net(actor: TensorDictModule, stochastic: bool) -> nn.Module | None:
-    """The nn.Module our builders put inside the actor: observation → (loc, scale) for SAC,
-    → μ(s) for TD3/DDPG; None for an actor of another shape."""
-    if stochastic:
-        modules = getattr(actor, "module", None)
-        if not isinstance(modules, nn.ModuleList) or len(modules) != 2:
-            return None
-        net, head = modules
-        if getattr(head, "distribution_class", None) is not TanhNormal or set(head.distribution_kwargs) - {"low", "high"}:
-            return None
-    else:
-        net = actor
-    if type(net) not in (TensorDictModule,) + _ACTOR_CLASSES or list(net.in_keys) != ["observation"]:
+    """The nn.Module inside the builders' actors: observation → (loc, scale) for SAC, → μ(s)
+    for TD3/DDPG; None for an actor of another shape."""
+    net = tanh_normal_net(actor) if stochastic else actor
+    if type(net) not in (TensorDictModule, *_ACTOR_CLASSES) or list(net.in_keys) != ["observation"]:
         return None
     return net.module if list(net.out_keys) == (["loc", "scale"] if stochastic else ["action"]) else None
 

@@ -34,9 +34,9 @@ def tanh_normal_rsample(loc: Tensor, scale: Tensor, low: Tensor, high: Tensor) -
     return action, (log_normal - log_jacobian).sum(-1)
 
 
-def _fast_head(actor: TensorDictModule) -> LinearChain | None:
-    """The standard TorchRL actor, an MLP → (loc, scale) → TanhNormal(low, high), is sampled with
-    plain tensors (2.5 → 0.3 ms a call here); any other actor goes through its distribution."""
+def tanh_normal_net(actor: TensorDictModule) -> TensorDictModule | None:
+    """The (loc, scale) network of the standard TorchRL actor, TensorDictModule → TanhNormal(low,
+    high), which the loss and the workers' policy sample with plain tensors; None otherwise."""
     modules = getattr(actor, "module", None)
     if not isinstance(modules, torch.nn.ModuleList) or len(modules) != 2:
         return None
@@ -49,7 +49,14 @@ def _fast_head(actor: TensorDictModule) -> LinearChain | None:
         or list(net.out_keys) != ["loc", "scale"]
     ):
         return None
-    return LinearChain.of(net.module, ("module", "0", "module"), len(net.in_keys))
+    return net
+
+
+def _fast_head(actor: TensorDictModule) -> LinearChain | None:
+    """An MLP (loc, scale) network runs on plain matmuls (2.5 → 0.3 ms a call here); any other
+    actor goes through its distribution."""
+    net = tanh_normal_net(actor)
+    return None if net is None else LinearChain.of(net.module, ("module", "0", "module"), len(net.in_keys))
 
 
 class SACLoss(ActorCriticLoss):
