@@ -1,6 +1,7 @@
 # `offpolicy learning`: the learning benchmark's grid, targets and references.
 # Each env trains for `frames` with the defaults of configs/ (plus `overrides`, each with its reason),
 # then is evaluated deterministically. Targets: mean over seeds of the final evaluation.
+# `algo_overrides` apply to one algo of one env only.
 seeds: [0, 1, 2]
 envs:
   Pendulum-v1:
@@ -13,6 +14,10 @@ envs:
     targets: {sac: 1000, td3: 1000, ddpg: 900}
     references: "TD3 paper (Fujimoto 2018): 1000 at 15k-25k frames"
     overrides: []
+    algo_overrides:
+      # The TD3 paper's learning rate (also Stable-Baselines3's TD3 default). With the seed's 3e-4,
+      # TD3 reached 497 ± 359 at 25k (183, 1000, 309), and TorchRL's own TD3Loss 248 on seed 0.
+      td3: [algo.lr=1e-3]
   HalfCheetah-v5:
     frames: 100000
     targets: {sac: 5000, td3: 5000, ddpg: null}  # null: report only

@@ -19,7 +19,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from pipeline.config import CONFIG_DIR, ConfigError, compose
+from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
 
 log = logging.getLogger("offpolicy")
 ALGOS = ("sac", "td3", "ddpg")
@@ -50,8 +50,12 @@ def main(argv: list[str]) -> int:
         for algo in args.algos.split(","):
             for seed in seeds:
                 run_dir = out / env / f"{algo}-seed{seed}"
+                overrides = [*spec["overrides"], *spec.get("algo_overrides", {}).get(algo, []), *args.overrides]
+                if not args.report_only:
+                    cfg = _config(env, algo, seed, frames, run_dir, overrides)
+                    _check_same_setup(run_dir, cfg)
                 if not args.report_only and not _finished(run_dir, frames):
-                    code = _train(env, algo, seed, frames, run_dir, [*spec["overrides"], *args.overrides])
+                    code = _train(run_dir, frames, cfg)
                     if code in INTERRUPTED:
                         log.warning("learning benchmark stopped at %s (exit %d); run it again to continue", run_dir, code)
                         return code
@@ -75,23 +79,58 @@ def _finished(run_dir: Path, frames: int) -> bool:
     return summary["exit_code"] == 0 and summary["frames"] >= frames
 
 
-def _train(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> int:
+def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:
+    try:
+        return compose([
+            f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
+            f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
+            f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
+        ])
+    except ConfigError as err:
+        raise SystemExit(f"offpolicy learning: error: {err}") from None
+
+
+#: Fields that do not change what a run learns: where it lives and how it reports.
+_NOT_SETUP = ("run_dir", "resume", "device", "logger", "ray")
+
+
+def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
+    """A run left by an earlier grid with other hyperparameters is never reused as this grid's."""
+    saved_path = run_dir / "config.yaml"
+    if not saved_path.exists():
+        return
+    saved = dict(_leaves(OmegaConf.to_container(OmegaConf.load(saved_path))))
+    wanted = dict(_leaves(OmegaConf.to_container(OmegaConf.structured(cfg))))
+    differ = sorted(
+        key for key in wanted.keys() | saved.keys()
+        if key.split(".")[0] not in _NOT_SETUP and saved.get(key) != wanted.get(key)
+    )
+    if differ:
+        raise SystemExit(
+            f"offpolicy learning: error: {run_dir} was trained with other settings ({', '.join(differ)}); "
+            "delete it or pass another --out"
+        )
+
+
+def _leaves(tree: dict, prefix: str = ""):
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield prefix + key, value
+
+
+def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
     """One run, resumed from its latest checkpoint when an earlier attempt was interrupted; its exit code."""
     from pipeline.checkpoint import Checkpointer
     from pipeline.train import train
 
-    try:
-        if Checkpointer(run_dir / "checkpoints").latest() is not None:
+    if Checkpointer(run_dir / "checkpoints").latest() is not None:
+        try:
             cfg = compose([f"resume={run_dir}", f"total_frames={frames}"], base=run_dir / "config.yaml")
-        else:
-            cfg = compose([
-                f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
-                f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
-                f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
-            ])
-    except ConfigError as err:
-        raise SystemExit(f"offpolicy learning: error: {err}") from None
-    log.info("learning benchmark: %s %s seed %d, %d frames -> %s", env, algo, seed, frames, run_dir)
+        except ConfigError as err:
+            raise SystemExit(f"offpolicy learning: error: {run_dir}: {err}") from None
+    log.info("learning benchmark: %s %s seed %d, %d frames -> %s", cfg.env, cfg.algo.name, cfg.seed, frames, run_dir)
     return train(cfg)["exit_code"]
 
 
@@ -125,8 +164,15 @@ def markdown_table(results: list[dict], grid: dict) -> str:
             f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
             f"{', '.join(f'{f:.0f}' for f in finals)} | {'–' if target is None else target} | {met} | {wall / 60:.1f} min |"
         )
-    refs = [f"- {env}: {spec['references']}" for env, spec in grid["envs"].items() if any(r["env"] == env for r in results)]
-    return "\n".join(rows + ["", "References:", *refs]) + "\n"
+    envs = [(env, spec) for env, spec in grid["envs"].items() if any(r["env"] == env for r in results)]
+    refs = [f"- {env}: {spec['references']}" for env, spec in envs]
+    changed = []
+    for env, spec in envs:
+        parts = [", ".join(spec["overrides"])] if spec["overrides"] else []
+        parts += [f"{algo} only: {', '.join(o)}" for algo, o in spec.get("algo_overrides", {}).items()]
+        changed += [f"- {env}: {'; '.join(parts)}"] if parts else []
+    overrides = ["", "Overrides of the defaults (configs/learning.yaml says why):", *changed] if changed else []
+    return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:

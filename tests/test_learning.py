@@ -69,6 +69,28 @@ def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch):
     assert calls == [0], "Ctrl-C in one run must not start the next"
 
 
+def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not_reused(tmp_path, monkeypatch):
+    import pipeline.train
+
+    seen = []
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append((cfg.algo.name, cfg.algo.lr)) or {"exit_code": 0})
+    argv = ["learning", "--envs", "InvertedPendulum-v5", "--algos", "sac,td3", "--seeds", "0", "--frames", "1000",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    assert seen == [("sac", 3e-4), ("td3", 1e-3)], "configs/learning.yaml gives TD3 on InvertedPendulum lr 1e-3"
+    # A run trained with another learning rate is not taken for this grid's.
+    run_dir = tmp_path / "InvertedPendulum-v5" / "td3-seed0"
+    run_dir.mkdir(parents=True)
+    from pipeline.config import compose
+    from omegaconf import OmegaConf
+
+    other = compose(["algo=td3", "env=InvertedPendulum-v5", "total_frames=1000", "eval_every=100",
+                     "eval_episodes=10", "checkpoint_every=200", f"run_dir={run_dir}"])
+    OmegaConf.save(OmegaConf.structured(other), run_dir / "config.yaml")
+    with pytest.raises(SystemExit, match=r"td3-seed0 was trained with other settings \(algo.lr\)"):
+        main(argv)
+
+
 @pytest.mark.slow
 def test_sac_reaches_the_pendulum_target_with_two_workers(tmp_path):
     """The issue's target: > −200 at 20k frames (RL Zoo: −157), default hyperparameters."""
