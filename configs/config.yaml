@@ -23,3 +23,4 @@ loss: ""
 loss_kwargs: {}
 device: auto
 compile: false
+threads: 0               # learner threads; 0: TorchRL's rule, cores - workers

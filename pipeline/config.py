@@ -107,6 +107,7 @@ class TrainConfig:
     loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
     compile: bool = doc("torch.compile the loss forward", False)
+    threads: int = doc("torch threads of the learner; 0 keeps TorchRL's choice, cores − workers (at least 1)", 0)
 
 
 _GROUPS = {
@@ -203,6 +204,8 @@ def validate(c: TrainConfig) -> None:
     for name, value in positive.items():
         if not value > 0:
             raise ConfigError(f"{name}: must be > 0, got {value}")
+    if c.threads < 0:
+        raise ConfigError(f"threads: must be >= 0, got {c.threads}")
     if not 0 <= a.gamma <= 1:
         raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
     if not 0 < a.tau <= 1:

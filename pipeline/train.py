@@ -150,7 +150,14 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         )
         return ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
 
-    workers = start_workers()
+    def start_workers_and_threads():
+        started = start_workers()
+        if cfg.threads:  # after the collector: TorchRL sets the learner's threads when it starts
+            torch.set_num_threads(cfg.threads)
+        return started
+
+    workers = start_workers_and_threads()
+    learner_threads = torch.get_num_threads()
     inserted_before = replay_buffer.frames_seen - progress.frames
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
@@ -231,7 +238,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                     exit_code, error = 1, f"{failure}{why}"
                     break
                 learner.publish(policy)
-                workers = _restart(workers, start_workers, replay_buffer, gate, inserted_before, frame_cap)
+                workers = _restart(workers, start_workers_and_threads, replay_buffer, gate, inserted_before, frame_cap)
                 restarts += 1
                 log.warning("restarted the workers (%d of %d allowed) with policy version %d",
                             restarts, cfg.collector.max_worker_restarts, learner.version)
@@ -263,6 +270,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         "loss": cfg.loss or type(learner.loss).__name__,
         "frames": progress.frames,
         "updates": learner.updates,
+        "learner_threads": learner_threads,
         "wall_time_s": progress.wall_time_s,
         **rates,
         "eval_return_mean": progress.eval_return_mean,

@@ -27,6 +27,7 @@ from helpers import SUMMARY_KEYS, children, run
         ("replay.capacity=100", "algo.batch_size"),
         ("loss=no_such_pkg.mod:Loss", "loss"),
         ("loss=torch.nn:Linear", "loss"),
+        ("threads=-1", "threads"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
@@ -65,7 +66,7 @@ def scalars(run_dir: Path) -> set[str]:
     "algo, sync, total, extra",
     [("sac", False, 1200, []), ("td3", True, 1200, []),
      # Workers claim whole batches: 1100 (not a multiple of 200) once admitted none past 1000 and hung.
-     ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2"])],
+     ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2", "threads=2"])],
 )
 def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, total, extra):
     summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", f"total_frames={total}", "eval_every=600", *extra)
@@ -77,6 +78,8 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["buffer_size"] == summary["frames"]
     assert summary["policy_version"] >= 7
+    if "threads=2" in extra:
+        assert summary["learner_threads"] == 2, "TorchRL sets the learner to cores − workers threads (1 here)"
     tags = scalars(run_dir)
     assert {"train/loss_qvalue", "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
             "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size",
