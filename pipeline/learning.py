@@ -17,6 +17,7 @@ import statistics
 from pathlib import Path
 
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
@@ -99,7 +100,14 @@ def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
     saved_path = run_dir / "config.yaml"
     if not saved_path.exists():
         return
-    saved = dict(_leaves(OmegaConf.to_container(OmegaConf.load(saved_path))))
+    try:  # a field added since the run was trained counts at its default
+        saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved_path))
+    except OmegaConfBaseException as err:
+        raise SystemExit(
+            f"offpolicy learning: error: {saved_path} does not fit this version ({str(err).splitlines()[0]}); "
+            "delete the run or pass another --out"
+        ) from None
+    saved = dict(_leaves(OmegaConf.to_container(saved)))
     wanted = dict(_leaves(OmegaConf.to_container(OmegaConf.structured(cfg))))
     differ = sorted(
         key for key in wanted.keys() | saved.keys()

@@ -84,11 +84,17 @@ def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not
     from pipeline.config import compose
     from omegaconf import OmegaConf
 
-    other = compose(["algo=td3", "env=InvertedPendulum-v5", "total_frames=1000", "eval_every=100",
-                     "eval_episodes=10", "checkpoint_every=200", f"run_dir={run_dir}"])
+    other_args = ["algo=td3", "env=InvertedPendulum-v5", "total_frames=1000", "eval_every=100",
+                  "eval_episodes=10", "checkpoint_every=200", f"run_dir={run_dir}", "logger.progress=false"]
+    other = compose(other_args)
     OmegaConf.save(OmegaConf.structured(other), run_dir / "config.yaml")
     with pytest.raises(SystemExit, match=r"td3-seed0 was trained with other settings \(algo.lr\)"):
         main(argv)
+    # A field added since a run was trained counts at its default: that run is still this grid's.
+    same = OmegaConf.to_container(OmegaConf.structured(compose([*other_args, "algo.lr=1e-3"])))
+    del same["threads"]
+    OmegaConf.save(OmegaConf.create(same), run_dir / "config.yaml")
+    assert main(argv) == 0
 
 
 @pytest.mark.slow
