@@ -28,8 +28,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import gymnasium as gym
-
 import torch
 import torchrl.objectives as trl
 from tensordict import TensorDict
@@ -38,6 +36,7 @@ from torchrl.objectives import SoftUpdate
 
 from losses import DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.learner import Learner, build_loss
+from pipeline.simulator import simulate, simulate_together
 
 OBS_DIM, ACT_DIM = 17, 6
 
@@ -164,29 +163,14 @@ class CollectionResult:
     frames_per_cpu_s: float
     simulator_steps_per_cpu_s: float
     cpu_efficiency: float
+    concurrent_simulator_steps_per_s: float
+    efficiency_vs_concurrent: float
 
 
 def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
     """Raw ``env.step`` calls per second in this process, resets included."""
-    steps, wall, _ = _simulate(env_id, seconds)
+    steps, wall, _ = simulate(env_id, seconds)
     return steps / wall
-
-
-def _simulate(env_id: str, seconds: float) -> tuple[int, float, float]:
-    """Steps of the raw env in ``seconds``: (steps, wall seconds, CPU seconds of this process)."""
-    env = gym.make(env_id)
-    env.reset(seed=0)
-    actions = [env.action_space.sample() for _ in range(1000)]
-    steps, start, cpu = 0, time.perf_counter(), time.process_time()
-    while time.perf_counter() - start < seconds:
-        for action in actions:
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                env.reset()
-        steps += len(actions)
-    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
-    env.close()
-    return steps, wall, cpu
 
 
 def _cpu_seconds(pids: list[int]) -> float:
@@ -221,7 +205,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     info = inspect_env(env_id)
     policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
     fpb = 200 * envs_per_worker
-    before = _simulate(env_id, seconds / 3)
+    before = simulate(env_id, seconds / 3)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
@@ -243,12 +227,14 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
             gate.close()
             shutdown_collector(collector)
     settle()
-    after = _simulate(env_id, seconds / 3)
+    after = simulate(env_id, seconds / 3)
     steps, sim_wall, sim_cpu = (x + y for x, y in zip(before, after))
     simulator, simulator_cpu = steps / sim_wall, steps / sim_cpu
+    together = simulator if workers == 1 else simulate_together(env_id, workers, seconds / 3)
     rate, per_cpu = frames / wall, frames / cpu if cpu else float("nan")
     return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator,
-                            cpu / (wall * workers), per_cpu, simulator_cpu, per_cpu / simulator_cpu)
+                            cpu / (wall * workers), per_cpu, simulator_cpu, per_cpu / simulator_cpu,
+                            together, rate / together)
 
 
 def settle(seconds: float = 2.0) -> None:
@@ -348,12 +334,14 @@ def collection_markdown(simulator: float, results: list[CollectionResult]) -> st
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
         "",
         "| workers | envs/worker | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers "
+        "| simulators at once, steps/s | efficiency vs them "
         "| CPU the workers got | frames per worker CPU s | simulator steps per CPU s | efficiency per CPU s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows += [
         f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} "
-        f"| {100 * r.efficiency:.0f}% | {100 * r.worker_cpu_share:.0f}% | {r.frames_per_cpu_s:.0f} "
+        f"| {100 * r.efficiency:.0f}% | {r.concurrent_simulator_steps_per_s:.0f} | {100 * r.efficiency_vs_concurrent:.0f}% "
+        f"| {100 * r.worker_cpu_share:.0f}% | {r.frames_per_cpu_s:.0f} "
         f"| {r.simulator_steps_per_cpu_s:.0f} | {100 * r.cpu_efficiency:.0f}% |"
         for r in results
     ]

@@ -19,6 +19,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert report["simulator_steps_per_s"] > 1000
     assert {(r["workers"], r["envs_per_worker"], r["sync"]) for r in report["collection"]} >= {(1, 1, False), (2, 32, False)}
     assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 and 0 < r["cpu_efficiency"] for r in report["collection"])
+    assert all(r["concurrent_simulator_steps_per_s"] > 1000 and r["efficiency_vs_concurrent"] > 0 for r in report["collection"])
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
@@ -33,3 +34,13 @@ def test_simulator_part_alone(tmp_path):
     report = json.loads((tmp_path / "b.json").read_text())
     assert report["simulator_steps_per_s"] > 1000
     assert not {"collection", "learner", "end_to_end"} & set(report)
+
+
+def test_simulators_at_once_are_measured_together_and_end():
+    """The hardware ceiling for k workers: k raw simulators stepping at the same time."""
+    import multiprocessing
+
+    from pipeline.simulator import simulate_together
+
+    assert simulate_together("Pendulum-v1", 2, 0.5) > 1000
+    assert not multiprocessing.active_children()

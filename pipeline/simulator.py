@@ -1,0 +1,65 @@
+"""The simulator limit: raw gymnasium steps/s, alone and with several processes at once.
+
+A light module (gymnasium only), so that the processes spawned to step the env at the same
+time start in a second, without torch.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from queue import Empty
+
+import gymnasium as gym
+
+
+def simulate(env_id: str, seconds: float, barrier=None) -> tuple[int, float, float]:
+    """Steps of the raw env in ``seconds``, random actions, resets included: (steps, wall
+    seconds, CPU seconds of this process). With a ``barrier``, the clock starts when every
+    party has built its env."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    actions = [env.action_space.sample() for _ in range(1000)]
+    if barrier is not None:
+        barrier.wait()
+    steps, start, cpu = 0, time.perf_counter(), time.process_time()
+    while time.perf_counter() - start < seconds:
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        steps += len(actions)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    env.close()
+    return steps, wall, cpu
+
+
+def _simulate_into(env_id: str, seconds: float, barrier, queue) -> None:
+    steps, wall, _ = simulate(env_id, seconds, barrier)
+    queue.put(steps / wall)
+
+
+def simulate_together(env_id: str, processes: int, seconds: float) -> float:
+    """Total raw steps/s of ``processes`` simulators stepping at the same time: the most that
+    many workers could reach on this machine (on this VM two got 71% of one each)."""
+    ctx = multiprocessing.get_context("spawn")
+    barrier, queue = ctx.Barrier(processes), ctx.Queue()
+    procs = [ctx.Process(target=_simulate_into, args=(env_id, seconds, barrier, queue), daemon=True) for _ in range(processes)]
+    for proc in procs:
+        proc.start()
+    rates: list[float] = []
+    try:
+        while len(rates) < processes:
+            try:
+                rates.append(queue.get(timeout=1.0))
+            except Empty:
+                dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(f"simulate_together: a {env_id} simulator process exited with code {dead[0]}") from None
+        return sum(rates)
+    finally:
+        for proc in procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
