@@ -259,11 +259,27 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
             f"collector.backend={backend}",
         ])
         summary = train(cfg)
-    keys = ("env_frames_per_s", "updates_per_s", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean")
+    keys = ("env_frames_per_s", "updates_per_s", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95",
+            "policy_lag_mean", "learner_threads")
     result = {"env": env_id, "backend": backend, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
+    # The learner alone right after, on as many threads as it had during the run.
+    settle()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(summary["learner_threads"])
+    try:
+        alone = bench_learners([("sac", "ours", False)], [256], _learner_device(), rounds=3)[0].updates_per_s
+    finally:
+        torch.set_num_threads(threads)
+    result["learner_only_same_threads_updates_per_s"] = alone
+    result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / alone
     return result
+
+
+def _learner_device() -> torch.device:
+    """Where training's ``device=auto`` puts the learner."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def bench_ray_buffers(env_id: str, batches: int = 20, samples: int = 200) -> dict:
@@ -417,7 +433,7 @@ def main(argv: list[str]) -> int:
         report["learner"] = [asdict(r) for r in results]
         sections.append(markdown(results))
     if "end_to_end" in parts:
-        ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, "cpu")]
+        ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, str(_learner_device()))]
         rate = ours[0].updates_per_s if ours else float("nan")
         report["end_to_end"] = e2e = bench_end_to_end(args.env, 1000 if args.quick else 4000, rate)
         sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
@@ -426,7 +442,8 @@ def main(argv: list[str]) -> int:
         sections.append(
             f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
             f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
-            f"{rate:.1f}; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
+            f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_same_threads']:.0f}% of the learner alone right after "
+            f"on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_same_threads_updates_per_s']:.1f}); weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
             f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
             + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
                else "Stable-Baselines3: full runs only" if args.quick else "Stable-Baselines3 not installed")
