@@ -23,4 +23,4 @@ loss: ""
 loss_kwargs: {}
 device: auto
 compile: false
-threads: 0               # learner threads; 0: TorchRL's rule, cores - workers
+threads: 0               # learner threads; 0: all it had (TorchRL's rule, cores - workers, was 18-26% slower at UTD 1)

@@ -107,7 +107,7 @@ class TrainConfig:
     loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
     compile: bool = doc("torch.compile the loss forward", False)
-    threads: int = doc("torch threads of the learner; 0 keeps TorchRL's choice, cores − workers (at least 1)", 0)
+    threads: int = doc("torch threads of the learner; 0: as many as the process had (TorchRL's collectors would leave it cores − workers)", 0)
 
 
 _GROUPS = {

@@ -90,12 +90,16 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json."""
     info = inspect_env(cfg.env)
-    if cfg.collector.backend != "ray":
-        return _train(cfg, info)
-    from collectors.ray_workers import ray_runtime
+    threads = torch.get_num_threads()
+    try:
+        if cfg.collector.backend != "ray":
+            return _train(cfg, info)
+        from collectors.ray_workers import ray_runtime
 
-    with ray_runtime(cfg.ray.address, cfg.ray.num_cpus or math.ceil(cfg.collector.workers * cfg.ray.cpus_per_worker)):
-        return _train(cfg, info)
+        with ray_runtime(cfg.ray.address, cfg.ray.num_cpus or math.ceil(cfg.collector.workers * cfg.ray.cpus_per_worker)):
+            return _train(cfg, info)
+    finally:
+        torch.set_num_threads(threads)  # the learner's (and TorchRL's) changes end with the run
 
 
 def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
@@ -150,10 +154,14 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         )
         return ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
 
+    threads = cfg.threads or torch.get_num_threads()
+
     def start_workers_and_threads():
+        """TorchRL's collector leaves the learner cores − workers threads when it starts, as if
+        the workers were always busy; under the rate limiter they mostly wait (at UTD 1 on 2 cores,
+        SAC on HalfCheetah ran 112–126 updates/s on 2 threads against 95–100 on TorchRL's 1)."""
         started = start_workers()
-        if cfg.threads:  # after the collector: TorchRL sets the learner's threads when it starts
-            torch.set_num_threads(cfg.threads)
+        torch.set_num_threads(threads)
         return started
 
     workers = start_workers_and_threads()

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pipeline.checkpoint import Checkpointer, load_state
@@ -69,6 +70,7 @@ def scalars(run_dir: Path) -> set[str]:
      ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2", "threads=2"])],
 )
 def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, total, extra):
+    threads = torch.get_num_threads()
     summary = run(tmp_path, f"algo={algo}", f"collector.sync={str(sync).lower()}", f"total_frames={total}", "eval_every=600", *extra)
     run_dir = Path(summary["run_dir"])
     assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
@@ -78,8 +80,9 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["buffer_size"] == summary["frames"]
     assert summary["policy_version"] >= 7
-    if "threads=2" in extra:
-        assert summary["learner_threads"] == 2, "TorchRL sets the learner to cores − workers threads (1 here)"
+    # TorchRL's collector sets the learner to cores − workers threads; ours keeps them, or takes `threads`.
+    assert summary["learner_threads"] == (2 if "threads=2" in extra else threads)
+    assert torch.get_num_threads() == threads, "the run gives the threads back"
     tags = scalars(run_dir)
     assert {"train/loss_qvalue", "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
             "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size",
