@@ -97,10 +97,13 @@ class LinearChain:
         """The network's output; weights stacked as [E, out, in] give [E, B, out] from [B, in].
         ``index`` picks critics of the stack (an int: one, unstacked)."""
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)
+        fresh = False  # x was allocated by the previous matmul, so a ReLU may overwrite it
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
-                x = layer(x)
+                x = torch.relu_(x) if fresh and type(layer) is nn.ReLU else layer(x)
+                fresh = False
                 continue
+            fresh = True
             weight, bias = layer
             if index is not None:
                 weight, bias = weight[index], None if bias is None else bias[index]
