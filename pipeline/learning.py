@@ -16,6 +16,7 @@ import logging
 import statistics
 from pathlib import Path
 
+import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -183,6 +184,15 @@ def markdown_table(results: list[dict], grid: dict) -> str:
     return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
+def seed_curves(curves: list[dict[int, float]]) -> tuple[list[int], np.ndarray]:
+    """Each seed's {frames: return} on common steps, as [seeds, steps]. Evaluations land at batch
+    boundaries, so the seeds' steps differ: each is interpolated onto the union of their steps,
+    over the span that every seed covers."""
+    lo, hi = max(min(c) for c in curves), min(max(c) for c in curves)
+    steps = sorted({s for c in curves for s in c if lo <= s <= hi})
+    return steps, np.stack([np.interp(steps, sorted(c), [c[s] for s in sorted(c)]) for c in curves])
+
+
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
     """Mean evaluation return over frames per algo, the seeds' range shaded, targets dashed."""
     if not results:
@@ -200,10 +210,9 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
         if not curves:
             continue
-        steps = sorted(set.intersection(*(set(c) for c in curves)))
-        values = [[c[s] for c in curves] for s in steps]
-        (line,) = ax.plot(steps, [statistics.fmean(v) for v in values], label=f"{algo} ({len(curves)} seeds)")
-        ax.fill_between(steps, [min(v) for v in values], [max(v) for v in values], color=line.get_color(), alpha=0.2)
+        steps, per_seed = seed_curves(curves)
+        (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({len(curves)} seeds)")
+        ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.2)
         target = spec["targets"].get(algo)
         if target is not None:
             ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)

@@ -58,6 +58,15 @@ def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path,
     assert resumed["exit_code"] == 0 and resumed["frames"] == 1000 == resumed["buffer_size"]
 
 
+def test_seeds_evaluated_at_different_frames_share_one_curve():
+    from pipeline.learning import seed_curves
+
+    steps, values = seed_curves([{100: 0.0, 200: 10.0, 300: 20.0}, {150: 4.0, 300: 8.0}])
+    assert steps == [150, 200, 300]
+    assert values[0].tolist() == [5.0, 10.0, 20.0]
+    assert values[1].tolist() == pytest.approx([4.0, 4.0 + 4.0 * 50 / 150, 8.0])
+
+
 def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch):
     import pipeline.train
 
