@@ -259,8 +259,8 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
             f"collector.backend={backend}",
         ])
         summary = train(cfg)
-    keys = ("env_frames_per_s", "updates_per_s", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95",
-            "policy_lag_mean", "learner_threads")
+    keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "utd_ratio", "weight_push_ms_median",
+            "weight_push_ms_p95", "policy_lag_mean", "learner_threads")
     result = {"env": env_id, "backend": backend, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
@@ -274,6 +274,7 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
         torch.set_num_threads(threads)
     result["learner_only_same_threads_updates_per_s"] = alone
     result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / alone
+    result["fraction_of_learner_only_learning"] = summary["updates_per_s_learning"] / learner_rate
     return result
 
 
@@ -443,7 +444,9 @@ def main(argv: list[str]) -> int:
             f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
             f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
             f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_same_threads']:.0f}% of the learner alone right after "
-            f"on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_same_threads_updates_per_s']:.1f}); weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
+            f"on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_same_threads_updates_per_s']:.1f}); "
+            f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
+            f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
             f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
             + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
                else "Stable-Baselines3: full runs only" if args.quick else "Stable-Baselines3 not installed")

@@ -174,7 +174,8 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     exit_code, error, restarts, failures = 0, "", 0, []
     push_ms: list[float] = []  # each weight push, publish to every worker's acknowledgment
     lags: list[float] = []  # versions between the learner and the policy that acted, per batch
-    rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "utd_ratio": 0.0}
+    rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "updates_per_s_learning": 0.0, "utd_ratio": 0.0}
+    learning_start: tuple[float, int] | None = None  # (time, updates) at this session's first update
     meter = StatsMeter()
     train_returns: list[float] = []
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -192,6 +193,8 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                         lags.append(policy_lag(fresh, learner.version))
                     progress.frames += new_frames
                     for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                        if learning_start is None:
+                            learning_start = (time.monotonic(), learner.updates)
                         batch = workers.on_buffer(replay_buffer.sample)
                         meter.add(learner.update(batch))
                         if learner.updates % cfg.publish_every == 0:
@@ -207,9 +210,12 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                     lost = max(0, gate.claimed - inserted - num_workers * fpb)
                     gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
                     elapsed = time.monotonic() - start
+                    learning = time.monotonic() - learning_start[0] if learning_start else 0.0
                     rates = {
                         "env_frames_per_s": (progress.frames - start_frames) / elapsed,
                         "updates_per_s": (learner.updates - start_updates) / elapsed,
+                        # Since the first update: without the workers' start-up and the random warm-up.
+                        "updates_per_s_learning": (learner.updates - learning_start[1]) / learning if learning else 0.0,
                         "utd_ratio": limiter.measured(progress.frames, learner.updates),
                     }
                     if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
