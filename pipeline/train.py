@@ -135,7 +135,12 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     shutil.rmtree(fault_dir, ignore_errors=True)
     fault_dir.mkdir()
 
+    threads = cfg.threads or torch.get_num_threads()
+
     def start_workers():
+        """TorchRL's collector leaves the learner cores − workers threads when it starts, as if
+        the workers were always busy; under the rate limiter they mostly wait (at UTD 1 on 2 cores,
+        SAC on HalfCheetah ran 112–126 updates/s on 2 threads against 95–100 on TorchRL's 1)."""
         shape = CollectionShape(
             num_workers, cfg.collector.envs_per_worker, fpb, cfg.collector.sync,
             init_random_frames=max(0, cfg.init_random_frames - progress.frames),
@@ -145,27 +150,20 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers
 
-            return RayWorkers(
+            started = RayWorkers(
                 cfg.env, policy, replay_buffer, gate, shape,
                 batch_timeout=cfg.collector.batch_timeout_s, cpus_per_worker=cfg.ray.cpus_per_worker,
             )
-        processes = make_collector(
-            cfg.env, policy, replay_buffer, shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s, pre_collect_hook=gate
-        )
-        return ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
-
-    threads = cfg.threads or torch.get_num_threads()
-
-    def start_workers_and_threads():
-        """TorchRL's collector leaves the learner cores − workers threads when it starts, as if
-        the workers were always busy; under the rate limiter they mostly wait (at UTD 1 on 2 cores,
-        SAC on HalfCheetah ran 112–126 updates/s on 2 threads against 95–100 on TorchRL's 1)."""
-        started = start_workers()
+        else:
+            processes = make_collector(
+                cfg.env, policy, replay_buffer, shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s,
+                pre_collect_hook=gate,
+            )
+            started = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
         torch.set_num_threads(threads)
         return started
 
-    workers = start_workers_and_threads()
-    learner_threads = torch.get_num_threads()
+    workers = start_workers()
     inserted_before = replay_buffer.frames_seen - progress.frames
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
@@ -252,7 +250,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                     exit_code, error = 1, f"{failure}{why}"
                     break
                 learner.publish(policy)
-                workers = _restart(workers, start_workers_and_threads, replay_buffer, gate, inserted_before, frame_cap)
+                workers = _restart(workers, start_workers, replay_buffer, gate, inserted_before, frame_cap)
                 restarts += 1
                 log.warning("restarted the workers (%d of %d allowed) with policy version %d",
                             restarts, cfg.collector.max_worker_restarts, learner.version)
@@ -284,7 +282,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         "loss": cfg.loss or type(learner.loss).__name__,
         "frames": progress.frames,
         "updates": learner.updates,
-        "learner_threads": learner_threads,
+        "learner_threads": threads,
         "wall_time_s": progress.wall_time_s,
         **rates,
         "eval_return_mean": progress.eval_return_mean,
