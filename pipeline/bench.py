@@ -5,10 +5,12 @@
    workers × envs_per_worker, sync and async; efficiency = frames/s ÷ (simulator × workers),
    with the simulator limit measured again around each configuration: this machine's speed
    drifts by 2-3× within minutes, so a limit taken once at the start misstates the ratio.
+   For k workers, k raw simulators stepping at once give the machine's own ceiling.
 3. ``learner``: updates/s through the real ``Learner.update`` (loss, one backward, fused Adam,
    SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
    in interleaved rounds (the median round is reported, so that a noisy machine biases none).
-4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3), with the
+4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3) and against
+   the learner alone right after it on the run's threads, with the
    weight-push latency (publish → every worker's acknowledgment) and the policy lag under load,
    and Stable-Baselines3's SAC at one update per step when it is installed (``.[bench]``).
 5. ``ray`` (with ``.[ray]``): the same SAC run with ``collector.backend=ray`` beside the process
