@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
@@ -138,13 +139,19 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
     )
 
 
-def written_since(replay_buffer: ReplayBuffer, start: int):
-    """The frames written from write count ``start`` on (at most a buffer's worth); None if none."""
-    count = replay_buffer.write_count - start
-    if count <= 0:
-        return None
-    capacity = replay_buffer.storage.max_size
-    return replay_buffer.storage[torch.arange(start, start + min(count, capacity)) % capacity]
+def written_since(replay_buffer: FrameReplayBuffer, start: int) -> tuple[TensorDictBase | None, int]:
+    """The frames written from write count ``start`` on (at most a buffer's worth; None if none),
+    and the write count they end at.
+
+    Read under the write lock: a worker's extend counts its frames before the storage's length
+    covers them, and reading in between indexed past the end (seen once on HalfCheetah).
+    """
+    with replay_buffer.write_lock:
+        end = replay_buffer.write_count
+        if end <= start:
+            return None, end
+        capacity = replay_buffer.storage.max_size
+        return replay_buffer.storage[torch.arange(start, start + min(end - start, capacity)) % capacity], end
 
 
 def episode_returns(frames) -> list[float]:

@@ -184,8 +184,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             try:
                 for _ in workers.batches():
                     new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
-                    fresh = written_since(replay_buffer, written)
-                    written = replay_buffer.write_count
+                    fresh, written = workers.on_buffer(partial(written_since, replay_buffer, written))
                     if fresh is not None:
                         train_returns += episode_returns(fresh)
                         lags.append(policy_lag(fresh, learner.version))
