@@ -1,0 +1,56 @@
+"""The shared buffer's write path: what a worker's collector hands it is stored frame by frame."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import LazyStackedTensorDict, TensorDict
+
+from pipeline.buffer import make_replay_buffer
+
+ENVS, STEPS = 4, 5
+
+
+def rollout_steps() -> list[TensorDict]:
+    """What TorchRL's collector stacks: one [envs] TensorDict per step, with a nested "next"."""
+    return [
+        TensorDict(
+            {
+                "observation": torch.full((ENVS, 3), float(t)) + torch.arange(ENVS)[:, None] / 10,
+                "action": torch.zeros(ENVS, 2),
+                "next": {"observation": torch.zeros(ENVS, 3), "reward": torch.full((ENVS, 1), float(t))},
+            },
+            [ENVS],
+        )
+        for t in range(STEPS)
+    ]
+
+
+def test_torchrl_flattens_its_rollout_into_one_tensordict_per_frame():
+    """Why ``FrameReplayBuffer.extend`` densifies first: with a replay buffer, TorchRL 0.14.1's
+    collector hands over a lazy stack over time, and flattening [envs, time] unbinds it into a
+    TensorDict per frame (per-frame select and re-stack were two thirds of a 64-env worker's time)."""
+    lazy = LazyStackedTensorDict.lazy_stack(rollout_steps(), dim=-1)
+    flat = lazy.reshape(-1)
+    assert isinstance(flat, LazyStackedTensorDict) and len(flat.tensordicts) == ENVS * STEPS
+
+
+def test_a_lazy_rollout_is_stored_as_its_dense_equivalent_env_by_env(tmp_path, monkeypatch):
+    steps = rollout_steps()
+    lazy_rb = make_replay_buffer(100, 8, tmp_path / "lazy")
+    dense_rb = make_replay_buffer(100, 8, tmp_path / "dense")
+    reached_storage, write = [], lazy_rb.storage.set
+
+    def recording_write(cursor, data, **kwargs):
+        reached_storage.append(type(data))
+        return write(cursor, data, **kwargs)
+
+    monkeypatch.setattr(lazy_rb.storage, "set", recording_write)
+    lazy_rb.extend(LazyStackedTensorDict.lazy_stack(steps, dim=-1))
+    assert reached_storage == [TensorDict]  # one dense write, no per-frame stack
+    dense_rb.extend(torch.stack(steps, dim=-1))
+    stored, expected = lazy_rb.storage[: ENVS * STEPS], dense_rb.storage[: ENVS * STEPS]
+    assert len(lazy_rb) == ENVS * STEPS
+    assert (stored == expected).all()
+    # env-major: env 0's five steps first, as the dense [envs, time] rollout flattens
+    assert stored["next", "reward"][:STEPS].squeeze(-1).tolist() == list(map(float, range(STEPS)))
+    assert torch.allclose(stored["observation"][STEPS:2 * STEPS, 0], torch.arange(STEPS) + 0.1)
