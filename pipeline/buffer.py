@@ -79,9 +79,10 @@ def _alive(pid: int) -> bool:
 class FrameReplayBuffer(ReplayBuffer):
     """Stores single frames: a worker with batched envs hands its rollout over as [envs, time].
 
-    TorchRL's collector hands it over as a lazy stack of per-step TensorDicts, whose flattening
-    unbinds it into one TensorDict per frame; it is stacked densely first (one stack per key),
-    which made a 64-env worker 3× faster here.
+    A single-process TorchRL ``Collector`` given this buffer hands its rollout over as a lazy
+    stack of per-step TensorDicts, whose flattening unbinds it into one TensorDict per frame; it
+    is stacked densely first, one stack per key (64 HalfCheetah envs: 4.0k → 12.9k frames/s).
+    The multiprocess workers already stack densely.
 
     Transitions with a non-finite observation, action or reward never enter: they are dropped
     and counted (``collector.non_finite=drop``; under the default, a worker stops first).

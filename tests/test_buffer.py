@@ -26,9 +26,10 @@ def rollout_steps() -> list[TensorDict]:
 
 
 def test_torchrl_flattens_its_rollout_into_one_tensordict_per_frame():
-    """Why ``FrameReplayBuffer.extend`` densifies first: with a replay buffer, TorchRL 0.14.1's
-    collector hands over a lazy stack over time, and flattening [envs, time] unbinds it into a
-    TensorDict per frame (per-frame select and re-stack were two thirds of a 64-env worker's time)."""
+    """Why ``FrameReplayBuffer.extend`` densifies first: given a replay buffer, TorchRL 0.14.1's
+    single-process ``Collector`` hands over a lazy stack over time, and flattening [envs, time]
+    unbinds it into a TensorDict per frame (per-frame select and re-stack were two thirds of the
+    time of such a collector over 64 envs)."""
     lazy = LazyStackedTensorDict.lazy_stack(rollout_steps(), dim=-1)
     flat = lazy.reshape(-1)
     assert isinstance(flat, LazyStackedTensorDict) and len(flat.tensordicts) == ENVS * STEPS
