@@ -95,8 +95,14 @@ class LinearChain:
         self, params: TensorDictBase, *inputs: Tensor, detach: bool = False, index: int | slice | None = None
     ) -> Tensor:
         """The network's output; weights stacked as [E, out, in] give [E, B, out] from [B, in].
-        ``index`` picks critics of the stack (an int: one, unstacked)."""
+        ``index`` picks critics of the stack (an int: one, unstacked).
+
+        A stack runs in the transposed layout, hᵀ = W hᵀ + b over [E, features, B]: the weight's
+        gradient, gᵀ h, then comes out as [E, out, in], where h Wᵀ's would be its transpose and
+        cost a copy of every weight per backward (12% of a critic's forward and backward here).
+        """
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)
+        stacked = False  # x is [E, features, B]
         fresh = False  # x was allocated by the previous matmul, so a ReLU may overwrite it
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
@@ -111,11 +117,11 @@ class LinearChain:
                 weight, bias = weight.detach(), None if bias is None else bias.detach()
             if weight.dim() == 2:
                 x = F.linear(x, weight, bias)
-            elif bias is None:
-                x = x @ weight.mT
-            else:  # [B, in] or [E, B, in] → [E, B, out]
-                x = torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight.mT)
-        return x
+                continue
+            if not stacked:  # [B, in] or [E, B, in] → [E, in, B]
+                x, stacked = x.mT.expand(weight.shape[0], *x.shape[-1:], x.shape[-2]), True
+            x = weight @ x if bias is None else torch.baddbmm(bias.unsqueeze(-1), weight, x)
+        return x.mT if stacked else x
 
 
 def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...] | nn.Module] | None:
