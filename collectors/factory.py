@@ -31,7 +31,7 @@ def make_collector(
     ``sync``). That alone does not bound collection: an async worker whose queue slot is taken
     collects and inserts again on every queue timeout, so ``pre_collect_hook`` (the rate
     limiter's gate, run in the worker before each batch) is what holds the workers back.
-    ``policy`` must be a copy of the trained actor; its weights move only through
+    ``policy`` must be a CPU copy of the trained actor; its weights move only through
     ``update_policy_weights_``, a shared-memory copy whose acknowledgments wait ``timeout`` s at
     most. Each worker's envs report faults into ``fault_dir``.
     """
@@ -49,7 +49,7 @@ def make_collector(
         total_frames=-1,
         init_random_frames=shape.init_random_frames,
         replay_buffer=replay_buffer,
-        device="cpu",
+        device=None,  # everything is on CPU already; "cpu" casts every step's TensorDict (1 env: 18% of a worker)
         pre_collect_hook=pre_collect_hook,
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
     )
