@@ -9,6 +9,7 @@ from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
+import torch
 from torchrl.data import Bounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
@@ -54,13 +55,16 @@ class CollectionShape:
     non_finite: str = "stop"
 
 
-def make_env(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None) -> EnvBase:
+def make_env(
+    env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False
+) -> EnvBase:
     """One TorchRL env; ``num_envs`` > 1 steps a gymnasium sync vector env of that size inside it.
 
     MuJoCo observations are float64: ``DoubleToFloat`` casts them for the float32 networks.
-    ``InitTracker`` marks episode starts, where Ornstein-Uhlenbeck noise resets; ``RewardSum``
-    carries the running return, so the learner reads training returns off the buffer. In a
-    worker, each gymnasium env is wrapped in an ``EnvGuard``.
+    ``RewardSum`` carries the running return, so the learner reads training returns off the
+    buffer. ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with
+    state to reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a
+    one-env step here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``.
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
@@ -71,7 +75,8 @@ def make_env(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None) -
         env = GymWrapper(gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED))
     else:
         env = GymWrapper(makers[0]())
-    return TransformedEnv(env, Compose(DoubleToFloat(), InitTracker(), RewardSum()))
+    transforms = [DoubleToFloat(), InitTracker(), RewardSum()] if episode_starts else [DoubleToFloat(), RewardSum()]
+    return TransformedEnv(env, Compose(*transforms))
 
 
 def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:
@@ -81,9 +86,19 @@ def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:
     return EnvGuard(env, worker.worker, index, worker.fault_dir, worker.non_finite)
 
 
-def env_factory(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None):
+def env_factory(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False):
     """A picklable constructor for the worker processes."""
-    return partial(make_env, env_id, num_envs, worker)
+    return partial(make_env, env_id, num_envs, worker, episode_starts)
+
+
+def reads_episode_starts(policy) -> bool:
+    """Whether ``policy`` reads TorchRL's episode-start flag, so that its envs must write it.
+
+    TorchRL's OU module reads "is_init" without listing it among its ``in_keys``: its
+    ``is_init_key`` attribute is what tells.
+    """
+    modules = policy.modules() if isinstance(policy, torch.nn.Module) else ()
+    return "is_init" in getattr(policy, "in_keys", ()) or any(getattr(m, "is_init_key", None) for m in modules)
 
 
 def inspect_env(env_id: str) -> EnvInfo:

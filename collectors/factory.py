@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 
-from collectors.envs import CollectionShape, WorkerSpec, env_factory
+from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from pipeline.buffer import WriteLockLost
 
@@ -36,7 +36,10 @@ def make_collector(
     most. Each worker's envs report faults into ``fault_dir``.
     """
     env_fns = [
-        env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid()))
+        env_factory(
+            env_id, shape.envs_per_worker, WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid()),
+            reads_episode_starts(policy),
+        )
         for worker in range(shape.workers)
     ]
     collector = Collector(

@@ -33,7 +33,7 @@ from ray.exceptions import RayActorError  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
-from collectors.envs import CollectionShape, WorkerSpec, env_factory  # noqa: E402
+from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts  # noqa: E402
 from collectors.supervisor import WorkerFailure  # noqa: E402
 from pipeline.config import ConfigError  # noqa: E402
 
@@ -108,7 +108,7 @@ class RayWorkers:
         self.num_workers = shape.workers
         _check_cpus(shape.workers, cpus_per_worker)
         env_fns = [
-            env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite))
+            env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite), reads_episode_starts(policy))
             for worker in range(shape.workers)
         ]
         with warnings.catch_warnings():  # about random frames in async mode: each actor takes its share

@@ -63,3 +63,27 @@ def test_every_frame_carries_the_version_and_ou_noise_keeps_torchrl_s_module():
     assert out[VERSION_KEY].tolist() == [7] * 5 and set(out.keys()) == {"observation", "action", VERSION_KEY}
     ou = exploration_policy(make_deterministic_actor(OBS, SPEC, 32), SPEC, stochastic=False, ou_noise=True)
     assert not isinstance(ou, ExplorationPolicy)
+
+
+def test_envs_write_episode_starts_only_for_a_policy_that_reads_them():
+    """OU noise resets where "is_init" is set (TorchRL's module only warns when it is missing);
+    the other policies' envs skip ``InitTracker``."""
+    import warnings
+
+    import gymnasium as gym
+
+    from collectors.envs import make_env, reads_episode_starts
+
+    space = gym.make("Pendulum-v1").action_space
+    spec = Bounded(torch.as_tensor(space.low), torch.as_tensor(space.high), shape=space.shape)
+    actor = make_deterministic_actor(3, spec, 32)
+    ou = exploration_policy(actor, spec, stochastic=False, ou_noise=True)
+    gaussian = exploration_policy(actor, spec, stochastic=False)
+    sac = exploration_policy(make_tanh_normal_actor(3, spec, 32), spec, stochastic=True)
+    assert reads_episode_starts(ou) and not reads_episode_starts(gaussian) and not reads_episode_starts(sac)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        rollout = make_env("Pendulum-v1", episode_starts=reads_episode_starts(ou)).rollout(3, ou)
+    assert not [w for w in record if "is_init" in str(w.message)]
+    assert rollout["is_init"][:, 0].tolist() == [True, False, False]
+    assert "is_init" not in make_env("Pendulum-v1", episode_starts=reads_episode_starts(sac)).reset().keys()
