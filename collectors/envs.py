@@ -13,7 +13,7 @@ import torch
 from torchrl.data import Bounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
-from collectors.guard import EnvGuard, die_with_parent
+from collectors.guard import EnvGuard, VectorEnvGuard, die_with_parent
 
 
 class EnvError(ValueError):
@@ -64,7 +64,8 @@ def make_env(
     ``RewardSum`` carries the running return, so the learner reads training returns off the
     buffer. ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with
     state to reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a
-    one-env step here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``.
+    one-env step here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``, and a
+    vector env in a ``VectorEnvGuard`` that checks the batch.
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
@@ -72,7 +73,8 @@ def make_env(
     if num_envs > 1:
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
         # subprocess per env inside each worker.
-        env = GymWrapper(gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED))
+        vector = gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        env = GymWrapper(vector if worker is None else VectorEnvGuard(vector))
     else:
         env = GymWrapper(makers[0]())
     transforms = [DoubleToFloat(), InitTracker(), RewardSum()] if episode_starts else [DoubleToFloat(), RewardSum()]

@@ -42,6 +42,7 @@ class EnvGuard(gym.Wrapper):
     def __init__(self, env: gym.Env, worker: int, index: int = 0, fault_dir: Path | None = None, non_finite: str = "stop"):
         super().__init__(env)
         self.worker, self.index, self.steps = worker, index, 0
+        self.checks = True  # off under a VectorEnvGuard, which checks the whole batch
         self.fault_dir = fault_dir
         self.non_finite = non_finite
         space = env.action_space
@@ -65,10 +66,12 @@ class EnvGuard(gym.Wrapper):
         """The env's step between checks. The checks cost one comparison per array when all is
         well (NaN fails a bound), and the info dict is dropped: TorchRL reads none of it, and
         merging it cost a vector env of 32 about 6% of a worker's time."""
+        if not self.checks:
+            obs, reward, terminated, truncated, _ = self._call(self.env.step, action)
+            self.steps += 1
+            return obs, reward, terminated, truncated, {}
         action = np.asarray(action)
-        if action.shape != self._shape or not (
-            ((action >= self.low) & (action <= self.high)).all() and (self._bounded or np.isfinite(action).all())
-        ):
+        if action.shape != self._shape or not _in_bounds(action, self.low, self.high, self._bounded):
             self._reject(action)
         obs, reward, terminated, truncated, _ = self._call(self.env.step, action)
         self.steps += 1
@@ -115,6 +118,49 @@ class EnvGuard(gym.Wrapper):
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(fault))
         os.replace(tmp, path)
+
+
+def _in_bounds(action: np.ndarray, low: np.ndarray, high: np.ndarray, bounded: bool) -> bool:
+    """low ≤ action ≤ high, and finite: NaN fails a bound, so only an unbounded space checks it."""
+    return bool(((action >= low) & (action <= high)).all() and (bounded or np.isfinite(action).all()))
+
+
+class VectorEnvGuard(gym.vector.VectorWrapper):
+    """``EnvGuard``'s checks over a sync vector env of guarded envs, on the whole batch at once:
+    one comparison per array a step instead of one per env (4 of a HalfCheetah env's 42 µs a
+    step here). A failing row is handed to its env's guard, which names it and acts as alone.
+    The per-env guards still step (counting steps, dropping the info dict, reporting raises)."""
+
+    def __init__(self, env: gym.vector.SyncVectorEnv):
+        super().__init__(env)
+        self.guards: list[EnvGuard] = list(env.envs)
+        for guard in self.guards:
+            guard.checks = False
+        self.low = np.stack([guard.low for guard in self.guards])
+        self.high = np.stack([guard.high for guard in self.guards])
+        self._bounded = all(guard._bounded for guard in self.guards)
+        self._shape = (len(self.guards), *self.guards[0]._shape)
+        self.autoreset_mode = env.autoreset_mode  # read by TorchRL's GymWrapper
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != self._shape or not _in_bounds(actions, self.low, self.high, self._bounded):
+            self._reject(actions)
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        if not (np.isfinite(obs).all() and np.isfinite(reward).all()):
+            finite = np.isfinite(obs).reshape(len(obs), -1).all(-1) & np.isfinite(reward)
+            for index in np.flatnonzero(~finite):
+                truncated[index] = self.guards[index]._non_finite(obs[index], reward[index]) or truncated[index]
+        return obs, reward, terminated, truncated, info
+
+    def _reject(self, actions: np.ndarray) -> None:
+        if actions.shape != self._shape:
+            self.guards[0]._fail(
+                ActionError(f"actions of shape {actions.shape} from worker {self.guards[0].worker}; its envs take {self._shape}")
+            )
+        for guard, action in zip(self.guards, actions):
+            if not _in_bounds(action, guard.low, guard.high, guard._bounded):
+                guard._reject(action)
 
 
 def read_faults(fault_dir: Path, worker: int) -> list[dict]:

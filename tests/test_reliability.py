@@ -11,6 +11,7 @@ import random
 import re
 import signal
 import time
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -20,7 +21,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from collectors.guard import ActionError, EnvGuard, NonFiniteError
+from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
 from helpers import children, claimed_frames, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state
@@ -63,10 +64,13 @@ def test_repeated_failures_stop_after_max_worker_restarts_with_a_checkpoint(tmp_
     assert not children()
 
 
-@pytest.mark.parametrize("env_id, key", [("NaNRewardPendulum-v0", "reward"), ("NaNObsPendulum-v0", "observation")])
-def test_non_finite_env_output_stops_the_run_naming_key_worker_and_step(tmp_path, monkeypatch, env_id, key):
+@pytest.mark.parametrize(
+    "env_id, key, envs",
+    [("NaNRewardPendulum-v0", "reward", 1), ("NaNObsPendulum-v0", "observation", 1), ("NaNObsPendulum-v0", "observation", 2)],
+)
+def test_non_finite_env_output_stops_the_run_naming_key_worker_and_step(tmp_path, monkeypatch, env_id, key, envs):
     monkeypatch.setenv("FAULT_STEP", "150")
-    summary = run(tmp_path, f"env=fault_envs:{env_id}", *SHORT)
+    summary = run(tmp_path, f"env=fault_envs:{env_id}", f"collector.envs_per_worker={envs}", *SHORT)
     assert summary["exit_code"] == 1 and summary["worker_restarts"] == 0
     error = summary["error"]
     assert f"NonFiniteError: non-finite {key}" in error and "step 150" in error and "worker " in error, error
@@ -123,6 +127,43 @@ def test_guard_on_a_non_finite_step(mode):
     else:
         *_, truncated, _ = env.step(np.zeros(1, np.float32))
         assert truncated, "drop mode ends the episode so that the next frame starts afresh"
+
+
+def _guarded_vector(n: int = 3, **kwargs) -> VectorEnvGuard:
+    guards = [partial(EnvGuard, gym.make("Pendulum-v1"), 1, index, **kwargs) for index in range(n)]
+    env = VectorEnvGuard(gym.vector.SyncVectorEnv(guards, autoreset_mode=gym.vector.AutoresetMode.DISABLED))
+    env.reset(seed=0)
+    return env
+
+
+@pytest.mark.parametrize(
+    "row, words",
+    [(None, "actions of shape (3, 2) from worker 1"), (np.nan, "non-finite action"), (2.5, "outside the bounds")],
+)
+def test_a_vector_guard_rejects_the_batch_naming_the_env(row, words, tmp_path):
+    env = _guarded_vector(fault_dir=tmp_path)
+    before = [guard.unwrapped.state.copy() for guard in env.guards]
+    actions = np.zeros((3, 2) if row is None else (3, 1), np.float32)
+    if row is not None:
+        actions[2] = row
+    with pytest.raises(ActionError, match=re.escape(words)) as err:
+        env.step(actions)
+    assert row is None or "worker 1, env 2, step 0" in str(err.value)
+    assert all((guard.unwrapped.state == state).all() for guard, state in zip(env.guards, before)), "no env stepped"
+    [report] = [json.loads(p.read_text()) for p in tmp_path.glob("worker-1-*.json")]
+    assert report["type"] == "ActionError" and words in report["message"]
+
+
+@pytest.mark.parametrize("mode", ["stop", "drop"])
+def test_a_vector_guard_on_a_non_finite_step_acts_on_that_env_only(mode):
+    env = _guarded_vector(non_finite=mode)
+    env.guards[1].unwrapped.state = np.array([np.nan, 0.0])
+    if mode == "stop":
+        with pytest.raises(NonFiniteError, match=r"non-finite observation .* worker 1, env 1, step 1"):
+            env.step(np.zeros((3, 1), np.float32))
+    else:
+        *_, truncated, _ = env.step(np.zeros((3, 1), np.float32))
+        assert truncated.tolist() == [False, True, False]
 
 
 def _hold_and_die(lock: OwnedLock) -> None:
