@@ -416,7 +416,8 @@ def main(argv: list[str]) -> int:
         if "collection" in parts:
             grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
             if not args.quick:
-                grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False)]
+                grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
+                         (1, 128, False), (1, 256, False), (2, 128, False)]
             for workers, envs, sync in grid:
                 collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
             report["collection"] = [asdict(r) for r in collection]
