@@ -126,6 +126,35 @@ class FrameReplayBuffer(ReplayBuffer):
         return super().extend(data, *args, **kwargs)
 
 
+class PlainViewMemmapStorage(LazyMemmapStorage):
+    """TorchRL's memory-mapped storage, read through plain-tensor views of the same memory.
+
+    Indexing the memory-mapped TensorDict wraps each result in a ``MemoryMappedTensor``, which
+    parses its file path, for every key and twice a read (slice to the length, then index):
+    a sample of 256 took 0.29 ms here, 0.15 ms through the views. The views are rebuilt when
+    the storage is replaced (first write, ``loads``) and never pickled to the workers.
+    """
+
+    _views: tuple[TensorDictBase, TensorDictBase] | None = None  # (the memmap storage, its plain views)
+
+    def get(self, index):
+        if not self.initialized:
+            return super().get(index)
+        if self._views is None or self._views[0] is not self._storage:
+            self._views = (self._storage, self._storage.apply(lambda t: t.as_subclass(torch.Tensor)))
+        views = self._views[1]
+        return (views if self._is_full else views[: self._len_along_dim0])[index]
+
+    def loads(self, path):
+        self._views = None
+        super().loads(path)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_views", None)
+        return state
+
+
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0) -> ReplayBuffer:
     """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
 
@@ -138,7 +167,7 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
     shutil.rmtree(scratch_dir, ignore_errors=True)
     scratch_dir.mkdir(parents=True)
     return FrameReplayBuffer(
-        storage=LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
+        storage=PlainViewMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
         sampler=RandomSampler(),
         batch_size=batch_size,
         shared=True,

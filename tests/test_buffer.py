@@ -55,3 +55,21 @@ def test_a_lazy_rollout_is_stored_as_its_dense_equivalent_env_by_env(tmp_path, m
     # env-major: env 0's five steps first, as the dense [envs, time] rollout flattens
     assert stored["next", "reward"][:STEPS].squeeze(-1).tolist() == list(map(float, range(STEPS)))
     assert torch.allclose(stored["observation"][STEPS:2 * STEPS, 0], torch.arange(STEPS) + 0.1)
+
+
+def test_reads_see_every_write_and_a_loaded_buffer_through_the_plain_views(tmp_path):
+    rb = make_replay_buffer(100, 8, tmp_path / "live")
+    rb.extend(torch.stack(rollout_steps(), dim=-1))
+    assert len(rb.sample()) == 8  # the views exist from here on
+    rb.extend(torch.stack(rollout_steps(), dim=-1)[:1].apply(lambda t: t + 100))
+    later = rb.storage[ENVS * STEPS : ENVS * STEPS + STEPS]
+    assert later["observation"][:, 0].tolist() == [100.0 + t for t in range(STEPS)]
+    assert type(later["observation"]) is torch.Tensor
+    assert "_views" not in rb.storage.__getstate__(), "the workers get the storage, never a copy of its memory"
+
+    rb.dumps(tmp_path / "saved")
+    other = make_replay_buffer(100, 8, tmp_path / "other")
+    other.extend(torch.stack(rollout_steps(), dim=-1).apply(lambda t: t - 7))
+    other.sample()
+    other.loads(tmp_path / "saved")
+    assert len(other) == len(rb) and (other.storage[: len(rb)] == rb.storage[: len(rb)]).all()
