@@ -33,12 +33,14 @@ class EnvInfo:
 @dataclass(frozen=True)
 class WorkerSpec:
     """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy, and
-    the learner's pid when the worker is its child (a Ray actor is not: 0)."""
+    the learner's pid when the worker is its child (a Ray actor is not: 0), and the niceness a
+    child takes."""
 
     worker: int
     fault_dir: Path
     non_finite: str = "stop"
     parent_pid: int = 0
+    nice: int = 0
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,7 @@ class CollectionShape:
     init_random_frames: int
     seed: int
     non_finite: str = "stop"
+    nice: int = 0
 
 
 def make_env(
@@ -69,6 +72,7 @@ def make_env(
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
+        os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
     makers = [partial(_make_gym, env_id, worker, index) for index in range(num_envs)]
     if num_envs > 1:
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a

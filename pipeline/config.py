@@ -62,6 +62,10 @@ class CollectorConfig:
     frames_per_batch: int = doc("frames each worker collects between two learner turns", 200)
     backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
+    nice: int = doc(
+        "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads run first "
+        "where there are fewer cores than workers plus learner threads, and the workers fill its gaps", 0
+    )
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
     timeout_s: float = doc("seconds a weight push (or a buffer write) may take before the worker counts as hung", 5.0)
     batch_timeout_s: float = doc("seconds the learner waits for any batch before the workers count as hung", 60.0)
@@ -214,6 +218,8 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(
             f"collector.non_finite: {c.collector.non_finite!r}; accepted: {', '.join(NON_FINITE_MODES)}"
         )
+    if not 0 <= c.collector.nice <= 19:
+        raise ConfigError(f"collector.nice: must be in [0, 19], got {c.collector.nice}")
     if c.collector.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts: must be >= 0, got {c.collector.max_worker_restarts}")
     if c.init_random_frames < 0:

@@ -92,8 +92,8 @@ def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, override
         raise SystemExit(f"offpolicy learning: error: {err}") from None
 
 
-#: Fields that do not change what a run learns: where it lives and how it reports.
-_NOT_SETUP = ("run_dir", "resume", "device", "logger", "ray")
+#: Fields that do not change what a run learns: where it lives, how it reports, how it is scheduled.
+_NOT_SETUP = ("run_dir", "resume", "device", "logger", "ray", "threads", "collector.nice")
 
 
 def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
@@ -112,7 +112,7 @@ def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
     wanted = dict(_leaves(OmegaConf.to_container(OmegaConf.structured(cfg))))
     differ = sorted(
         key for key in wanted.keys() | saved.keys()
-        if key.split(".")[0] not in _NOT_SETUP and saved.get(key) != wanted.get(key)
+        if not any(key == name or key.startswith(name + ".") for name in _NOT_SETUP) and saved.get(key) != wanted.get(key)
     )
     if differ:
         raise SystemExit(

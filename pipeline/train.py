@@ -146,6 +146,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             init_random_frames=max(0, cfg.init_random_frames - progress.frames),
             seed=cfg.seed + progress.frames,
             non_finite=cfg.collector.non_finite,
+            nice=cfg.collector.nice,
         )
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers

@@ -29,6 +29,7 @@ from helpers import SUMMARY_KEYS, children, run
         ("loss=no_such_pkg.mod:Loss", "loss"),
         ("loss=torch.nn:Linear", "loss"),
         ("threads=-1", "threads"),
+        ("collector.nice=20", "collector.nice"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys):

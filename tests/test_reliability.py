@@ -280,11 +280,18 @@ NEEDS_RAY = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="
 )
 def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig, group, code, backend):
     run_dir, shm = tmp_path / "run", shm_entries()
-    proc = launch(run_dir, "total_frames=100000", f"collector.backend={backend}", "ray.num_cpus=2")
+    nice = 5 if backend == "process" else 0
+    proc = launch(run_dir, "total_frames=100000", f"collector.backend={backend}", "ray.num_cpus=2", f"collector.nice={nice}")
     try:
         wait_for_claims(run_dir, 800, proc, timeout=180)  # past init_random_frames=400: workers up, updates running
         descendants = workers_of(proc)
         assert len(descendants) >= 2
+        if nice:  # the workers yield to the learner, which keeps its own priority
+            deadline = time.monotonic() + 30  # one worker may still be building its envs
+            while any(p.nice() != nice for p in descendants) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert [p.nice() for p in descendants] == [nice] * len(descendants)
+            assert psutil.Process(proc.pid).nice() == 0
         start = time.monotonic()
         os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
         assert proc.wait(timeout=30) == code, stderr_of(proc)[-2000:]
