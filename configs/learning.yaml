@@ -24,3 +24,7 @@ envs:
     references: "TD3 paper: 5514 at 100k; SAC v2 paper ~11250 at 1M; CleanRL 9635 at 1M (v4)"
     overrides:
       - init_random_frames=10000  # the seed's table, and both papers' MuJoCo setup: 1e4 uniform warm-up frames
+    algo_overrides:
+      # The TD3 paper's learning rate, as on InvertedPendulum. With the seed's 3e-4, TD3 ended at
+      # 4663 ± 584 (4830, 5280, 3879); with 1e-3 at 5663 ± 855 (4688, 5529, 6773), same seeds.
+      td3: [algo.lr=1e-3]

@@ -1,6 +1,6 @@
 algo:
   name: td3
-  lr: 0.0003
+  lr: 0.001
   gamma: 0.99
   tau: 0.005
   batch_size: 256
@@ -43,7 +43,7 @@ publish_every: 100
 eval_every: 10000
 eval_episodes: 10
 checkpoint_every: 20000
-run_dir: runs/learning/HalfCheetah-v5/td3-seed2
+run_dir: runs/learning-hc-td3-lr1e-3/HalfCheetah-v5/td3-seed2
 resume: ''
 loss: ''
 loss_kwargs: {}
