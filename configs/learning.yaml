@@ -18,6 +18,10 @@ envs:
       # The TD3 paper's learning rate (also Stable-Baselines3's TD3 default). With the seed's 3e-4,
       # TD3 reached 497 ± 359 at 25k (183, 1000, 309), and TorchRL's own TD3Loss 248 on seed 0.
       td3: [algo.lr=1e-3]
+      # The same rate, as the TD3 paper's own DDPG ("our DDPG") takes it. With 3e-4, DDPG reached
+      # 1000 on every seed but lost it: 726 ± 388 at 25k (1000, 177, 1000). With 1e-3: 1000 ± 0,
+      # reached at 11k-14k frames and held on all three seeds.
+      ddpg: [algo.lr=1e-3]
   HalfCheetah-v5:
     frames: 100000
     targets: {sac: 5000, td3: 5000, ddpg: null}  # null: report only

@@ -1,6 +1,6 @@
 algo:
   name: ddpg
-  lr: 0.0003
+  lr: 0.001
   gamma: 0.99
   tau: 0.005
   batch_size: 256
@@ -43,7 +43,7 @@ publish_every: 100
 eval_every: 2500
 eval_episodes: 10
 checkpoint_every: 5000
-run_dir: runs/learning/InvertedPendulum-v5/ddpg-seed1
+run_dir: runs/learning-ip-ddpg-lr1e-3/InvertedPendulum-v5/ddpg-seed1
 resume: ''
 loss: ''
 loss_kwargs: {}
