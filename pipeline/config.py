@@ -63,8 +63,8 @@ class CollectorConfig:
     backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     nice: int = doc(
-        "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads run first "
-        "where there are fewer cores than workers plus learner threads, and the workers fill its gaps", 0
+        "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads take "
+        "precedence when the machine is busy (no clear gain measured at UTD 1 on 2 cores)", 0
     )
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
     timeout_s: float = doc("seconds a weight push (or a buffer write) may take before the worker counts as hung", 5.0)
