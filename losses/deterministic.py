@@ -48,13 +48,17 @@ class TD3Loss(ActorCriticLoss):
         self._init_bounds(actor_network, action_spec)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         self._init_critics(qvalue_network, num_qvalue_nets)
-        self._calls = 0
+        # Updates since the last actor update, mod policy_delay: an int that takes policy_delay
+        # values, so that torch.compile builds one graph per phase (a growing count recompiled
+        # at every call until dynamo's limit, then ran eager).
+        self._phase = 0
 
     def get_extra_state(self) -> dict:
-        return {"calls": self._calls}
+        return {"phase": self._phase}
 
     def set_extra_state(self, state: dict) -> None:
-        self._calls = state["calls"]
+        # checkpoints written before the phase kept the count of calls
+        self._phase = state["phase"] if "phase" in state else state["calls"] % self.policy_delay
 
     def policy_action(self, td: TensorDictBase, params: TensorDictBase | None = None) -> Tensor:
         params = self.actor_network_params if params is None else params
@@ -63,7 +67,7 @@ class TD3Loss(ActorCriticLoss):
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         self.check_batch(batch, self.action_spec.shape[-1])
-        self._calls += 1
+        self._phase = (self._phase + 1) % self.policy_delay
         with torch.no_grad():
             next_action = self.policy_action(batch.get("next"), self.target_actor_network_params)
             if self.policy_noise > 0:
@@ -76,7 +80,7 @@ class TD3Loss(ActorCriticLoss):
             q_target = self.td_target(batch, q_next)
         q = self.q_values(self.qvalue_network_params, batch, batch.get("action"))
         out = TensorDict(loss_qvalue=(q - q_target).pow(2).mean(-1).sum(0), batch_size=[])
-        if self._calls % self.policy_delay == 0:
+        if self._phase == 0:
             action = self.policy_action(batch)
             q_pi = self.q_values(self.qvalue_network_params, batch, action, detach=True, critics=1)
             out["loss_actor"] = -q_pi[0].mean()

@@ -666,6 +666,24 @@ def test_td3_actor_term_every_policy_delay_calls(delay, actor_calls):
     assert present == actor_calls
 
 
+@pytest.mark.parametrize("algo, delay", [("td3", 2), ("ddpg", 1)])
+def test_compiled_delayed_actor_compiles_once_per_phase(algo, delay):
+    """A growing call count was a guard of the compiled loss: TD3 recompiled at every update
+    until dynamo's limit of 8, then ran eager; the phase takes ``policy_delay`` values."""
+    from torch._dynamo.testing import CompileCounter
+
+    torch._dynamo.reset()
+    loss = _build(algo, policy_delay=delay) if algo == "td3" else _build(algo)
+    counter = CompileCounter()
+    compiled = torch.compile(loss, backend=counter)
+    batch = make_batch(16)
+    present = ["loss_actor" in compiled(batch).keys() for _ in range(2 * delay)]
+    frames = counter.frame_count
+    present += ["loss_actor" in compiled(batch).keys() for _ in range(4 * delay)]
+    assert counter.frame_count == frames, "no compilation after the first round of phases"
+    assert present == [i % delay == delay - 1 for i in range(6 * delay)]
+
+
 def test_ddpg_actor_term_every_call():
     loss = _build("ddpg")
     torch.manual_seed(51)
