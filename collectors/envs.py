@@ -72,7 +72,8 @@ def make_env(
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
-        os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
+        if worker.nice > os.getpriority(os.PRIO_PROCESS, 0):  # lowering it back would need privileges
+            os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
     makers = [partial(_make_gym, env_id, worker, index) for index in range(num_envs)]
     if num_envs > 1:
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a

@@ -10,6 +10,8 @@ import os
 import random
 import re
 import signal
+import subprocess
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -381,3 +383,16 @@ def test_a_collected_weight_sync_scheme_sends_nothing_to_the_workers():
         theirs_queue.get(timeout=0.5)
     with pytest.raises(Empty):  # ours: nothing sent, the queue still open
         ours_queue.get(timeout=0.5)
+
+
+def test_a_worker_never_runs_at_a_higher_priority_than_the_learner_it_inherits():
+    """Under ``nice 5``, collector.nice=0 keeps the worker at 5: lowering it would need privileges
+    (and the worker would die on EPERM as a normal user)."""
+    script = (
+        "import os, sys, tempfile; from pathlib import Path; from collectors.envs import make_env, WorkerSpec\n"
+        "for n in (0, 7):\n"
+        "    make_env('Pendulum-v1', 1, WorkerSpec(0, Path(tempfile.mkdtemp()), 'stop', os.getppid(), n))\n"
+        "    print(os.getpriority(os.PRIO_PROCESS, 0))\n"
+    )
+    out = subprocess.run(["nice", "-n", "5", sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["5", "7"], out.stderr[-2000:]
