@@ -66,16 +66,15 @@ class EnvGuard(gym.Wrapper):
         """The env's step between checks. The checks cost one comparison per array when all is
         well (NaN fails a bound), and the info dict is dropped: TorchRL reads none of it, and
         merging it cost a vector env of 32 about 6% of a worker's time."""
-        if not self.checks:
-            obs, reward, terminated, truncated, _ = self._call(self.env.step, action)
-            self.steps += 1
-            return obs, reward, terminated, truncated, {}
-        action = np.asarray(action)
-        if action.shape != self._shape or not _in_bounds(action, self.low, self.high, self._bounded):
-            self._reject(action)
+        if self.checks:
+            action = np.asarray(action)
+            if action.shape != self._shape or not _in_bounds(action, self.low, self.high, self._bounded):
+                self._reject(action)
         obs, reward, terminated, truncated, _ = self._call(self.env.step, action)
         self.steps += 1
-        if not (np.isfinite(obs).all() and (math.isfinite(reward) if isinstance(reward, float) else np.isfinite(reward).all())):
+        if self.checks and not (
+            np.isfinite(obs).all() and (math.isfinite(reward) if isinstance(reward, float) else np.isfinite(reward).all())
+        ):
             truncated = self._non_finite(obs, reward) or truncated
         return obs, reward, terminated, truncated, {}
 
