@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import LazyStackedTensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
@@ -131,19 +131,28 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
 
     Indexing the memory-mapped TensorDict wraps each result in a ``MemoryMappedTensor``, which
     parses its file path, for every key and twice a read (slice to the length, then index):
-    a sample of 256 took 0.29 ms here, 0.15 ms through the views. The views are rebuilt when
-    the storage is replaced (first write, ``loads``) and never pickled to the workers.
+    a sample of 256 took 0.29 ms here, 0.15 ms through the views. A sampler's index (one 1-D
+    tensor) is gathered key by key with ``index_select`` into a TensorDict built without
+    TensorDict's checks: 14 HalfCheetah keys from 100k frames, 218 → 56 µs, against TensorDict
+    indexing of the views. The views are rebuilt when the storage is replaced (first write,
+    ``loads``) and never pickled to the workers.
     """
 
-    _views: tuple[TensorDictBase, TensorDictBase] | None = None  # (the memmap storage, its plain views)
+    _views: tuple[TensorDictBase, TensorDictBase, tuple] | None = None  # (the storage, its views, their tree)
 
     def get(self, index):
         if not self.initialized:
             return super().get(index)
         if self._views is None or self._views[0] is not self._storage:
-            self._views = (self._storage, self._storage.apply(lambda t: t.as_subclass(torch.Tensor)))
+            views = self._storage.apply(lambda t: t.as_subclass(torch.Tensor))
+            self._views = (self._storage, views, _tree(views))
+        length = None if self._is_full else self._len_along_dim0
+        if isinstance(index, torch.Tensor) and index.dim() == 1 and self.ndim == 1 and not (
+            index.dtype.is_floating_point or index.dtype == torch.bool
+        ):
+            return _gather(self._views[2], index, length)
         views = self._views[1]
-        return (views if self._is_full else views[: self._len_along_dim0])[index]
+        return (views if length is None else views[:length])[index]
 
     def loads(self, path):
         self._views = None
@@ -153,6 +162,29 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
         state = super().__getstate__()
         state.pop("_views", None)
         return state
+
+
+def _tree(td: TensorDictBase) -> tuple:
+    """(device, batch dims after the first, {key: tensor or subtree}): what ``_gather`` walks."""
+    return td.device, td.batch_size[1:], {
+        key: _tree(value) if isinstance(value, TensorDictBase) else value for key, value in td.items()
+    }
+
+
+def _gather(tree: tuple, index: torch.Tensor, length: int | None) -> TensorDict:
+    """Rows ``index`` of every leaf, among the first ``length`` (an index past them raises, as
+    TorchRL's storage does)."""
+    device, batch_tail, leaves = tree
+    return TensorDict._new_unsafe(
+        {
+            key: _gather(leaf, index, length) if isinstance(leaf, tuple)
+            else (leaf if length is None else leaf[:length]).index_select(0, index)
+            for key, leaf in leaves.items()
+        },
+        batch_size=torch.Size([index.numel(), *batch_tail]),
+        device=device,
+        nested=False,
+    )
 
 
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0) -> ReplayBuffer:

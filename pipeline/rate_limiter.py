@@ -75,6 +75,8 @@ class InsertGate:
         """Claim one batch if the limit allows it, without waiting (the Ray backend's learner
         claims for its actors before asking them for a batch)."""
         state = self.state
+        if state[1] + self.frames_per_batch > state[0]:  # an unlocked look: waiting workers poll without the lock
+            return False
         with open(self.path, "rb") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict
 
@@ -73,3 +74,24 @@ def test_reads_see_every_write_and_a_loaded_buffer_through_the_plain_views(tmp_p
     other.sample()
     other.loads(tmp_path / "saved")
     assert len(other) == len(rb) and (other.storage[: len(rb)] == rb.storage[: len(rb)]).all()
+
+
+def test_a_sampled_index_reads_what_tensordict_indexing_reads(tmp_path):
+    """The sampler's index takes a gather per key, built into a TensorDict without checks: the
+    same keys, values, dtypes and nested batch sizes as indexing the storage, and an index past
+    what was written still raises."""
+    rb = make_replay_buffer(100, 8, tmp_path / "rb")
+    frames = torch.stack(rollout_steps(), dim=-1).reshape(-1)
+    frames["collector", "traj_ids"] = torch.arange(ENVS * STEPS)[:, None]
+    frames["done"] = torch.arange(ENVS * STEPS)[:, None] % 3 == 0
+    rb.extend(frames)
+    index = torch.tensor([3, 0, 19, 3, 7])
+    gathered, expected = rb.storage.get(index), frames[index]
+    assert set(gathered.keys(True, True)) == set(expected.keys(True, True))
+    for key in expected.keys(True, True):
+        assert gathered.get(key).dtype == expected.get(key).dtype
+        assert torch.equal(gathered.get(key), expected.get(key)), key
+    assert gathered.batch_size == gathered["next"].batch_size == gathered["collector"].batch_size == (5,)
+    assert len(rb.sample()) == 8
+    with pytest.raises((IndexError, RuntimeError)):  # a row allocated but never written
+        rb.storage.get(torch.tensor([ENVS * STEPS]))
