@@ -106,7 +106,10 @@ class LinearChain:
         fresh = False  # x was allocated by the previous matmul, so a ReLU may overwrite it
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
-                x = torch.relu_(x) if fresh and type(layer) is nn.ReLU else layer(x)
+                if type(layer) is nn.ReLU and torch.compiler.is_compiling():
+                    x = compiled_relu(x)
+                else:
+                    x = torch.relu_(x) if fresh and type(layer) is nn.ReLU else layer(x)
                 fresh = False
                 continue
             fresh = True
@@ -122,6 +125,40 @@ class LinearChain:
                 x, stacked = x.mT.expand(weight.shape[0], *x.shape[-1:], x.shape[-2]), True
             x = weight @ x if bias is None else torch.baddbmm(bias.unsqueeze(-1), weight, x)
         return x.mT if stacked else x
+
+
+@torch.library.custom_op("offpolicy::relu", mutates_args=())
+def compiled_relu(x: Tensor) -> Tensor:
+    """ReLU as an op that Inductor calls rather than generates, with an opaque backward.
+
+    Inductor (torch 2.14, CPU) saves the mask (h ≤ 0) of a ReLU whose output no weight
+    gradient needs, the critics' in the actor term, as a bool tensor, and its generated
+    float → bool store ran at 12 ns an element here: 3.6 ms of an 11 ms compiled SAC update,
+    against 0.1 ms in eager. Opaque, the output itself is saved and the mask never stored.
+    """
+    return torch.relu(x)
+
+
+@compiled_relu.register_fake
+def _(x: Tensor) -> Tensor:
+    return torch.empty_like(x)
+
+
+@torch.library.custom_op("offpolicy::relu_backward", mutates_args=())
+def _relu_backward(grad: Tensor, out: Tensor) -> Tensor:
+    return torch.ops.aten.threshold_backward(grad, out, 0)
+
+
+@_relu_backward.register_fake
+def _(grad: Tensor, out: Tensor) -> Tensor:
+    return torch.empty_like(grad)
+
+
+def _save_output(ctx, inputs, output) -> None:
+    ctx.save_for_backward(output)
+
+
+compiled_relu.register_autograd(lambda ctx, grad: _relu_backward(grad, ctx.saved_tensors[0]), setup_context=_save_output)
 
 
 def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...] | nn.Module] | None:

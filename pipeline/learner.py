@@ -86,7 +86,9 @@ class Learner:
         self.target_updater = ForeachSoftUpdate(loss, tau=tau)
         params = [p for p in loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
-        self.forward = torch.compile(loss) if compile else loss
+        # Inductor's own CPU randn (a counter-based generator, element by element) took 0.5 ms of
+        # a compiled SAC update for 3k normals; the eager generator is called instead.
+        self.forward = torch.compile(loss, options={"fallback_random": True}) if compile else loss
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False

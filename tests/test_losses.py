@@ -943,3 +943,24 @@ def test_learner_target_updates_act_on_the_restored_weights():
     for key in before.keys(True, True):
         expected = 0.5 * before.get(key) + 0.5 * trained.loss.qvalue_network_params.get(key)
         torch.testing.assert_close(loss.target_qvalue_network_params.get(key), expected)
+
+
+@pytest.mark.parametrize("kind", ["sac", "td3"])
+def test_compiled_learner_takes_the_eager_steps(kind):
+    """``compile=true`` trains the same: the compiled ReLU (an op Inductor calls, not generates)
+    has ReLU's gradient, and the compiled loss draws its noise from the eager generator."""
+    from pipeline.learner import Learner
+
+    torch._dynamo.reset()
+    batch = make_batch(32)
+    runs = []
+    for compile in (False, True):
+        learner = Learner(_build(kind), lr=1e-2, tau=0.5, device=torch.device("cpu"), compile=compile)
+        torch.manual_seed(60)
+        for _ in range(3):
+            learner.update(batch)
+        runs.append(learner.loss.state_dict())
+    eager, compiled = runs
+    assert eager.keys() == compiled.keys()
+    for key in eager:
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
