@@ -250,10 +250,14 @@ def settle(seconds: float = 2.0) -> None:
 
 
 def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
-    """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate."""
+    """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate, and
+    against the learner alone right before and right after it on the run's threads: this
+    machine's speed drifts within a minute, and their mean brackets the run."""
     from pipeline.config import compose
     from pipeline.train import train
 
+    settle()
+    before = _learner_alone(torch.get_num_threads())  # the threads train() takes under threads=0
     with tempfile.TemporaryDirectory() as tmp:
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
@@ -266,18 +270,24 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
     result = {"env": env_id, "backend": backend, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
-    # The learner alone right after, on as many threads as it had during the run.
     settle()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(summary["learner_threads"])
-    try:
-        alone = bench_learners([("sac", "ours", False)], [256], _learner_device(), rounds=3)[0].updates_per_s
-    finally:
-        torch.set_num_threads(threads)
-    result["learner_only_same_threads_updates_per_s"] = alone
-    result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / alone
+    after = _learner_alone(summary["learner_threads"])
+    result["learner_only_before_updates_per_s"] = before
+    result["learner_only_same_threads_updates_per_s"] = after
+    result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / after
+    result["fraction_of_learner_only_around"] = summary["updates_per_s"] / ((before + after) / 2)
     result["fraction_of_learner_only_learning"] = summary["updates_per_s_learning"] / learner_rate
     return result
+
+
+def _learner_alone(threads: int) -> float:
+    """SAC's learner alone (B=256, 3 rounds) on ``threads`` intra-op threads."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return bench_learners([("sac", "ours", False)], [256], _learner_device(), rounds=3)[0].updates_per_s
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _learner_device() -> torch.device:
@@ -446,8 +456,9 @@ def main(argv: list[str]) -> int:
         sections.append(
             f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
             f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
-            f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_same_threads']:.0f}% of the learner alone right after "
-            f"on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_same_threads_updates_per_s']:.1f}); "
+            f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
+            f"after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
+            f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
             f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
             f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
             f"policy lag {e2e['policy_lag_mean']:.2f} versions; "

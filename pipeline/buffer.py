@@ -133,8 +133,8 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
     parses its file path, for every key and twice a read (slice to the length, then index):
     a sample of 256 took 0.29 ms here, 0.15 ms through the views. A sampler's index (one 1-D
     tensor) is gathered key by key with ``index_select`` into a TensorDict built without
-    TensorDict's checks: 14 HalfCheetah keys from 100k frames, 218 → 56 µs, against TensorDict
-    indexing of the views. The views are rebuilt when the storage is replaced (first write,
+    TensorDict's checks: 14 HalfCheetah keys from 100k frames, 197 → 82 µs a read against
+    TensorDict indexing of the views. The views are rebuilt when the storage is replaced (first write,
     ``loads``) and never pickled to the workers.
     """
 
