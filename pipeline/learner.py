@@ -87,8 +87,10 @@ class Learner:
         params = [p for p in loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
         # Inductor's own CPU randn (a counter-based generator, element by element) took 0.5 ms of
-        # a compiled SAC update for 3k normals; the eager generator is called instead.
-        self.forward = torch.compile(loss, options={"fallback_random": True}) if compile else loss
+        # a compiled SAC update for 3k normals; the eager generator is called instead. On CPU the
+        # graph's wrapper is C++, not Python: SAC at B=256 on 2 threads, 180 → 190 updates/s.
+        options = {"fallback_random": True, "cpp_wrapper": device.type == "cpu"}
+        self.forward = torch.compile(loss, options=options) if compile else loss
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False
