@@ -91,6 +91,11 @@ class Learner:
         # graph's wrapper is C++, not Python: SAC at B=256 on 2 threads, 180 → 190 updates/s.
         options = {"fallback_random": True, "cpp_wrapper": device.type == "cpu"}
         self.forward = torch.compile(loss, options=options) if compile else loss
+        if compile:
+            # TorchRL wraps every loss's forward in one function, and dynamo keeps 8 compiled
+            # versions of a function: a process that compiled more losses (the bench, 12; a
+            # learning grid) ran the rest eager, with only a warning.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False

@@ -964,3 +964,20 @@ def test_compiled_learner_takes_the_eager_steps(kind):
     assert eager.keys() == compiled.keys()
     for key in eager:
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
+
+
+def test_a_process_compiles_more_than_eight_losses(monkeypatch):
+    """TorchRL wraps every loss's forward in one function, of which dynamo kept 8 compiled
+    versions: the bench compiles 12 learners, and from the ninth on they ran eager."""
+    from torch._dynamo.testing import CompileCounter
+
+    from pipeline.learner import Learner
+
+    counter, compile = CompileCounter(), torch.compile
+    monkeypatch.setattr(torch, "compile", lambda model, options=None: compile(model, backend=counter))
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 8)
+    torch._dynamo.reset()
+    batch = make_batch(16)
+    for _ in range(10):
+        Learner(_build("ddpg"), lr=1e-3, tau=0.1, device=torch.device("cpu"), compile=True).update(batch)
+    assert counter.frame_count == 10
