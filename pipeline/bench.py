@@ -115,6 +115,11 @@ def bench_learners(
             for _ in range(5 if not compiled else 10):  # warm-up (and compilation)
                 learner.update(batch)
             runs[algo, impl, compiled, b] = (learner, batch, [])
+    # One unmeasured round in the measured order: compiled losses that share TorchRL's forward
+    # wrapper still recompiled once there after their own warm-up (1-11 updates/s in that round).
+    for learner, batch, _ in runs.values():
+        for _ in range(updates_per_round):
+            learner.update(batch)
     for _ in range(rounds):
         for learner, batch, times in runs.values():
             _sync(device)
