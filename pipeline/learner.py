@@ -86,16 +86,17 @@ class Learner:
         self.target_updater = ForeachSoftUpdate(loss, tau=tau)
         params = [p for p in loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
-        # Inductor's own CPU randn (a counter-based generator, element by element) took 0.5 ms of
-        # a compiled SAC update for 3k normals; the eager generator is called instead. On CPU the
-        # graph's wrapper is C++, not Python: SAC at B=256 on 2 threads, 180 → 190 updates/s.
-        options = {"fallback_random": True, "cpp_wrapper": device.type == "cpu"}
-        self.forward = torch.compile(loss, options=options) if compile else loss
+        self.forward = loss
         if compile:
             # TorchRL wraps every loss's forward in one function, and dynamo keeps 8 compiled
             # versions of a function: a process that compiled more losses (the bench, 12; a
             # learning grid) ran the rest eager, with only a warning.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
+            # Inductor's own CPU randn (counter-based, element by element) took 0.5 ms of a SAC
+            # update for 3k normals: the eager generator is called instead. On CPU the graph's
+            # wrapper is C++, not Python: SAC at B=256 on 2 threads, 180 → 190 updates/s.
+            options = {"fallback_random": True, "cpp_wrapper": device.type == "cpu"}
+            self.forward = torch.compile(loss, options=options)
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False

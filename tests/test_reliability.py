@@ -218,8 +218,13 @@ def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
 
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
-    """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s."""
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 5, total=1600)
+    """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s.
+
+    Alone this is detected 5.3-5.4 s after the stop; inside the full suite on the 2-core VM it
+    took 11.1 s once (the learner reaches its next push later). The bound is what matters: a few
+    timeouts, never the batch timeout (60 s) or a hang.
+    """
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 10, total=1600)
     reason = summary["worker_failures"][0]["reason"]
     assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
 
