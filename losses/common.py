@@ -106,10 +106,11 @@ class LinearChain:
         fresh = False  # x was allocated by the previous matmul, so a ReLU may overwrite it
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
-                if type(layer) is nn.ReLU and torch.compiler.is_compiling():
+                relu = type(layer) is nn.ReLU
+                if relu and torch.compiler.is_compiling():
                     x = compiled_relu(x)
                 else:
-                    x = torch.relu_(x) if fresh and type(layer) is nn.ReLU else layer(x)
+                    x = torch.relu_(x) if relu and fresh else layer(x)
                 fresh = False
                 continue
             fresh = True
