@@ -9,7 +9,10 @@ from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
+import numpy as np
 import torch
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from torchrl.data import Bounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
@@ -41,6 +44,7 @@ class WorkerSpec:
     non_finite: str = "stop"
     parent_pid: int = 0
     nice: int = 0
+    share_model: bool = True
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,7 @@ class CollectionShape:
     seed: int
     non_finite: str = "stop"
     nice: int = 0
+    share_model: bool = True
 
 
 def make_env(
@@ -68,22 +73,64 @@ def make_env(
     buffer. ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with
     state to reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a
     one-env step here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``, and a
-    vector env in a ``VectorEnvGuard`` that checks the batch.
+    vector env in a ``VectorEnvGuard`` that checks the batch. The MuJoCo envs of a vector env
+    share one model (``share_mujoco_model``) unless ``worker.share_model`` is false.
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
         if worker.nice > os.getpriority(os.PRIO_PROCESS, 0):  # lowering it back would need privileges
             os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
-    makers = [partial(_make_gym, env_id, worker, index) for index in range(num_envs)]
     if num_envs > 1:
+        envs = [_make_gym(env_id, worker, index) for index in range(num_envs)]
+        if worker is None or worker.share_model:
+            share_mujoco_model(envs)
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
         # subprocess per env inside each worker.
-        vector = gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        vector = gym.vector.SyncVectorEnv(
+            [partial(_itself, env) for env in envs], autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
         env = GymWrapper(vector if worker is None else VectorEnvGuard(vector))
     else:
-        env = GymWrapper(makers[0]())
+        env = GymWrapper(_make_gym(env_id, worker, 0))
     transforms = [DoubleToFloat(), InitTracker(), RewardSum()] if episode_starts else [DoubleToFloat(), RewardSum()]
     return TransformedEnv(env, Compose(*transforms))
+
+
+def share_mujoco_model(envs: list[gym.Env]) -> int:
+    """Point the MuJoCo envs of one worker at the first one's ``MjModel``, each with its own
+    ``MjData``; returns how many now share it.
+
+    One model, many data is how MuJoCo runs simulations side by side. ``gym.make`` loads a model
+    per env (HalfCheetah: 0.5 MB), and 256 of them stepped in turn missed the caches: 70 µs a
+    step against 52 with one model (40 for one env alone). Only a model equal byte for byte to
+    the first is replaced, so envs built differently keep theirs; an env that changes its model
+    while it runs (domain randomization) needs ``collector.share_model=false``.
+    """
+    first = envs[0].unwrapped
+    if not isinstance(first, MujocoEnv):
+        return 0
+    model, reference = first.model, _model_bytes(first.model)
+    shared = 1
+    for env in envs[1:]:
+        sim = env.unwrapped
+        if type(sim) is not type(first) or not np.array_equal(_model_bytes(sim.model), reference):
+            continue
+        sim.model, sim.data = model, mujoco.MjData(model)
+        renderer = getattr(sim, "mujoco_renderer", None)
+        if renderer is not None:
+            renderer.model, renderer.data = sim.model, sim.data
+        shared += 1
+    return shared
+
+
+def _model_bytes(model: mujoco.MjModel) -> np.ndarray:
+    buffer = np.empty(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer
+
+
+def _itself(env: gym.Env) -> gym.Env:
+    return env
 
 
 def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:

@@ -108,7 +108,10 @@ class RayWorkers:
         self.num_workers = shape.workers
         _check_cpus(shape.workers, cpus_per_worker)
         env_fns = [
-            env_factory(env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite), reads_episode_starts(policy))
+            env_factory(
+                env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite, share_model=shape.share_model),
+                reads_episode_starts(policy),
+            )
             for worker in range(shape.workers)
         ]
         with warnings.catch_warnings():  # about random frames in async mode: each actor takes its share

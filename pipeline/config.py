@@ -66,6 +66,10 @@ class CollectorConfig:
         "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads take "
         "precedence when the machine is busy (no clear gain measured at UTD 1 on 2 cores)", 0
     )
+    share_model: bool = doc(
+        "the MuJoCo envs of a worker share one MjModel, each with its own MjData (a quarter less time a step "
+        "at 256 envs); false for envs that change their model while they run", True
+    )
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
     timeout_s: float = doc("seconds a weight push (or a buffer write) may take before the worker counts as hung", 5.0)
     batch_timeout_s: float = doc("seconds the learner waits for any batch before the workers count as hung", 60.0)

@@ -147,6 +147,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             seed=cfg.seed + progress.frames,
             non_finite=cfg.collector.non_finite,
             nice=cfg.collector.nice,
+            share_model=cfg.collector.share_model,
         )
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers

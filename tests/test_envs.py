@@ -1,0 +1,54 @@
+"""The envs a worker steps: MuJoCo envs of one vector env share their model, never their state."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from collectors.envs import WorkerSpec, make_env, share_mujoco_model
+
+
+def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
+    obs = [env.reset(seed=seed)[0]]
+    obs += [env.step(action)[0] for action in actions]
+    return np.stack(obs)
+
+
+def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
+    actions = np.random.default_rng(0).uniform(-1, 1, (3, 60, 6)).astype(np.float32)
+    shared = [gym.make("HalfCheetah-v5") for _ in range(3)]
+    assert share_mujoco_model(shared) == 3
+    assert len({id(env.unwrapped.model) for env in shared}) == 1
+    assert len({id(env.unwrapped.data) for env in shared}) == 3
+    # Interleaved steps: a state that leaked between the envs would show.
+    trajectories = [[env.reset(seed=i)[0]] for i, env in enumerate(shared)]
+    for t in range(actions.shape[1]):
+        for i, env in enumerate(shared):
+            trajectories[i].append(env.step(actions[i, t])[0])
+    for i in range(3):
+        alone = _trajectory(gym.make("HalfCheetah-v5"), i, actions[i])
+        np.testing.assert_array_equal(np.stack(trajectories[i]), alone)
+
+
+def test_a_model_that_differs_from_the_first_keeps_its_own():
+    envs = [gym.make("HalfCheetah-v5") for _ in range(3)]
+    envs[1].unwrapped.model.body_mass[1] *= 2
+    heavy = envs[1].unwrapped.model
+    assert share_mujoco_model(envs) == 2
+    assert envs[1].unwrapped.model is heavy
+    assert envs[2].unwrapped.model is envs[0].unwrapped.model
+
+
+def test_envs_without_a_mujoco_model_are_left_alone():
+    envs = [gym.make("Pendulum-v1") for _ in range(2)]
+    assert share_mujoco_model(envs) == 0
+
+
+def test_a_worker_shares_its_model_unless_told_not_to(tmp_path):
+    def models(share: bool) -> int:
+        env = make_env("HalfCheetah-v5", 3, WorkerSpec(0, tmp_path, share_model=share))
+        vector = env.base_env._env  # TorchRL's GymWrapper → our VectorEnvGuard → SyncVectorEnv
+        return len({id(sim.unwrapped.model) for sim in vector.env.envs})
+
+    assert models(True) == 1
+    assert models(False) == 3
