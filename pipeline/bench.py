@@ -254,10 +254,14 @@ def settle(seconds: float = 2.0) -> None:
     time.sleep(seconds)
 
 
-def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str = "process") -> dict:
+def bench_end_to_end(
+    env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int = 1
+) -> dict:
     """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate, and
     against the learner alone right before and right after it on the run's threads: this
-    machine's speed drifts within a minute, and their mean brackets the run."""
+    machine's speed drifts within a minute, and their mean brackets the run. With one env per
+    worker (the default), TorchRL's per-step cost, about 0.9 ms of worker CPU a frame here, is
+    taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs."""
     from pipeline.config import compose
     from pipeline.train import train
 
@@ -267,12 +271,13 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
-            f"collector.backend={backend}",
+            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
         ])
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "utd_ratio", "weight_push_ms_median",
             "weight_push_ms_p95", "policy_lag_mean", "learner_threads")
-    result = {"env": env_id, "backend": backend, "frames": frames, **{k: summary[k] for k in keys},
+    result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers, "envs_per_worker": envs_per_worker,
+              "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
     settle()
@@ -283,6 +288,27 @@ def bench_end_to_end(env_id: str, frames: int, learner_rate: float, backend: str
     result["fraction_of_learner_only_around"] = summary["updates_per_s"] / ((before + after) / 2)
     result["fraction_of_learner_only_learning"] = summary["updates_per_s_learning"] / learner_rate
     return result
+
+
+#: The end-to-end run's second collector shape: a vector env of this many envs per worker.
+BATCHED_ENVS = 4
+
+
+def _end_to_end_line(e2e: dict, rate: float, sb3: float | None, quick: bool) -> str:
+    return (
+        f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames, {e2e['workers']} workers × "
+        f"{e2e['envs_per_worker']} env(s)): {e2e['env_frames_per_s']:.1f} frames/s, "
+        f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
+        f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
+        f"after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
+        f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
+        f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
+        f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median "
+        f"{e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
+        f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
+        + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
+           else "Stable-Baselines3: full runs only" if quick else "Stable-Baselines3 not installed")
+    )
 
 
 def _learner_alone(threads: int) -> float:
@@ -432,7 +458,7 @@ def main(argv: list[str]) -> int:
             grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
             if not args.quick:
                 grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
-                         (1, 128, False), (1, 256, False), (2, 128, False)]
+                         (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
             for workers, envs, sync in grid:
                 collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
             report["collection"] = [asdict(r) for r in collection]
@@ -454,22 +480,15 @@ def main(argv: list[str]) -> int:
     if "end_to_end" in parts:
         ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, str(_learner_device()))]
         rate = ours[0].updates_per_s if ours else float("nan")
-        report["end_to_end"] = e2e = bench_end_to_end(args.env, 1000 if args.quick else 4000, rate)
+        runs = {"end_to_end": bench_end_to_end(args.env, 1000 if args.quick else 4000, rate)}
+        if not args.quick:
+            runs["end_to_end_batched"] = bench_end_to_end(args.env, 4000, rate, envs_per_worker=BATCHED_ENVS)
         sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
-        e2e["sb3_sac_steps_per_s"] = sb3
-        e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
-        sections.append(
-            f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames): {e2e['env_frames_per_s']:.1f} frames/s, "
-            f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
-            f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
-            f"after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
-            f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
-            f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
-            f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median {e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
-            f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
-            + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
-               else "Stable-Baselines3: full runs only" if args.quick else "Stable-Baselines3 not installed")
-        )
+        for name, e2e in runs.items():
+            report[name] = e2e
+            e2e["sb3_sac_steps_per_s"] = sb3
+            e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
+            sections.append(_end_to_end_line(e2e, rate, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
         frames = 1000 if args.quick else 4000
