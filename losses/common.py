@@ -107,7 +107,7 @@ class LinearChain:
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
                 relu = type(layer) is nn.ReLU
-                if relu and torch.compiler.is_compiling():
+                if relu and detach and torch.compiler.is_compiling():
                     x = compiled_relu(x)
                 else:
                     x = torch.relu_(x) if relu and fresh else layer(x)
@@ -130,12 +130,15 @@ class LinearChain:
 
 @torch.library.custom_op("offpolicy::relu", mutates_args=())
 def compiled_relu(x: Tensor) -> Tensor:
-    """ReLU as an op that Inductor calls rather than generates, with an opaque backward.
+    """ReLU as an op that Inductor calls rather than generates, with an opaque backward, for
+    the chains with frozen weights (``detach``: the critics in the actor term).
 
     Inductor (torch 2.14, CPU) saves the mask (h ≤ 0) of a ReLU whose output no weight
-    gradient needs, the critics' in the actor term, as a bool tensor, and its generated
-    float → bool store ran at 12 ns an element here: 3.6 ms of an 11 ms compiled SAC update,
-    against 0.1 ms in eager. Opaque, the output itself is saved and the mask never stored.
+    gradient needs as a bool tensor, and its generated float → bool store ran at 12 ns an
+    element here: 3.6 ms of an 11 ms compiled SAC update, against 0.1 ms in eager. Opaque, the
+    output itself is saved and the mask never stored. Where the weights train, the output is
+    saved anyway and Inductor's own ReLU is cheaper than a Python op's dispatch: SAC at B=256,
+    one thread, 15.0 → 13.0 ms of CPU an update with this op for the frozen chains only.
     """
     return torch.relu(x)
 
