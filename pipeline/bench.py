@@ -255,33 +255,36 @@ def settle(seconds: float = 2.0) -> None:
 
 
 def bench_end_to_end(
-    env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int = 1
+    env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int = 1,
+    compile: bool = False,
 ) -> dict:
     """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate, and
     against the learner alone right before and right after it on the run's threads: this
     machine's speed drifts within a minute, and their mean brackets the run. With one env per
     worker (the default), TorchRL's per-step cost, about 0.9 ms of worker CPU a frame here, is
-    taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs."""
+    taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs.
+    ``compile``: the compiled learner, against the compiled learner alone (its compilation, a
+    few seconds from Inductor's cache, counts in the run)."""
     from pipeline.config import compose
     from pipeline.train import train
 
     settle()
-    before = _learner_alone(torch.get_num_threads())  # the threads train() takes under threads=0
+    before = _learner_alone(torch.get_num_threads(), compile)  # the threads train() takes under threads=0
     with tempfile.TemporaryDirectory() as tmp:
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
-            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
+            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}", f"compile={str(compile).lower()}",
         ])
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "utd_ratio", "weight_push_ms_median",
             "weight_push_ms_p95", "policy_lag_mean", "learner_threads")
     result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers, "envs_per_worker": envs_per_worker,
-              "frames": frames, **{k: summary[k] for k in keys},
+              "compiled": compile, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
     settle()
-    after = _learner_alone(summary["learner_threads"])
+    after = _learner_alone(summary["learner_threads"], compile)
     result["learner_only_before_updates_per_s"] = before
     result["learner_only_same_threads_updates_per_s"] = after
     result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / after
@@ -294,12 +297,12 @@ def bench_end_to_end(
 BATCHED_ENVS = 4
 
 
-def _end_to_end_line(e2e: dict, rate: float, sb3: float | None, quick: bool) -> str:
+def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
     return (
-        f"end to end (SAC, {e2e['env']}, UTD 1, {e2e['frames']} frames, {e2e['workers']} workers × "
-        f"{e2e['envs_per_worker']} env(s)): {e2e['env_frames_per_s']:.1f} frames/s, "
+        f"end to end (SAC{', compiled' if e2e['compiled'] else ''}, {e2e['env']}, UTD 1, {e2e['frames']} frames, "
+        f"{e2e['workers']} workers × {e2e['envs_per_worker']} env(s)): {e2e['env_frames_per_s']:.1f} frames/s, "
         f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
-        f"{rate:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
+        f"{e2e['learner_only_updates_per_s']:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
         f"after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
         f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
         f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
@@ -311,12 +314,12 @@ def _end_to_end_line(e2e: dict, rate: float, sb3: float | None, quick: bool) -> 
     )
 
 
-def _learner_alone(threads: int) -> float:
+def _learner_alone(threads: int, compile: bool = False) -> float:
     """SAC's learner alone (B=256, 3 rounds) on ``threads`` intra-op threads."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return bench_learners([("sac", "ours", False)], [256], _learner_device(), rounds=3)[0].updates_per_s
+        return bench_learners([("sac", "ours", compile)], [256], _learner_device(), rounds=3)[0].updates_per_s
     finally:
         torch.set_num_threads(previous)
 
@@ -478,17 +481,23 @@ def main(argv: list[str]) -> int:
         report["learner"] = [asdict(r) for r in results]
         sections.append(markdown(results))
     if "end_to_end" in parts:
-        ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == ("sac", "ours", False, 256, str(_learner_device()))]
-        rate = ours[0].updates_per_s if ours else float("nan")
-        runs = {"end_to_end": bench_end_to_end(args.env, 1000 if args.quick else 4000, rate)}
+        def rate(compiled: bool) -> float:
+            key = ("sac", "ours", compiled, 256, str(_learner_device()))
+            ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
+            return ours[0].updates_per_s if ours else float("nan")
+
+        runs = {"end_to_end": bench_end_to_end(args.env, 1000 if args.quick else 4000, rate(False))}
         if not args.quick:
-            runs["end_to_end_batched"] = bench_end_to_end(args.env, 4000, rate, envs_per_worker=BATCHED_ENVS)
+            runs["end_to_end_batched"] = bench_end_to_end(args.env, 4000, rate(False), envs_per_worker=BATCHED_ENVS)
+            runs["end_to_end_compiled"] = bench_end_to_end(
+                args.env, 4000, rate(True), envs_per_worker=BATCHED_ENVS, compile=True
+            )
         sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
         for name, e2e in runs.items():
             report[name] = e2e
             e2e["sb3_sac_steps_per_s"] = sb3
             e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
-            sections.append(_end_to_end_line(e2e, rate, sb3, args.quick))
+            sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
         frames = 1000 if args.quick else 4000
