@@ -37,7 +37,8 @@ def make_collector(
     """
     env_fns = [
         env_factory(
-            env_id, shape.envs_per_worker, WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid(), shape.nice, shape.share_model),
+            env_id, shape.envs_per_worker,
+            WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid(), shape.nice, shape.share_model),
             reads_episode_starts(policy),
         )
         for worker in range(shape.workers)

@@ -274,7 +274,8 @@ def bench_end_to_end(
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
-            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}", f"compile={str(compile).lower()}",
+            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
+            f"compile={str(compile).lower()}",
         ])
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "utd_ratio", "weight_push_ms_median",
@@ -302,8 +303,8 @@ def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
         f"end to end (SAC{', compiled' if e2e['compiled'] else ''}, {e2e['env']}, UTD 1, {e2e['frames']} frames, "
         f"{e2e['workers']} workers × {e2e['envs_per_worker']} env(s)): {e2e['env_frames_per_s']:.1f} frames/s, "
         f"{e2e['updates_per_s']:.1f} updates/s = {100 * e2e['fraction_of_learner_only']:.0f}% of the learner-only "
-        f"{e2e['learner_only_updates_per_s']:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the learner alone right before and "
-        f"after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
+        f"{e2e['learner_only_updates_per_s']:.1f}, and {100 * e2e['fraction_of_learner_only_around']:.0f}% of the "
+        f"learner alone right before and after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
         f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
         f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
         f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median "
