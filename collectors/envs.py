@@ -115,7 +115,9 @@ def share_mujoco_model(envs: list[gym.Env]) -> int:
         sim = env.unwrapped
         if type(sim) is not type(first) or not np.array_equal(_model_bytes(sim.model), reference):
             continue
-        sim.model, sim.data = model, mujoco.MjData(model)
+        data = mujoco.MjData(model)
+        mujoco.mj_copyData(data, model, sim.data)  # whatever the env set up in its own data
+        sim.model, sim.data = model, data
         renderer = getattr(sim, "mujoco_renderer", None)
         if renderer is not None:
             renderer.model, renderer.data = sim.model, sim.data

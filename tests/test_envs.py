@@ -17,7 +17,9 @@ def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
 def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
     actions = np.random.default_rng(0).uniform(-1, 1, (3, 60, 6)).astype(np.float32)
     shared = [gym.make("HalfCheetah-v5") for _ in range(3)]
+    shared[2].unwrapped.data.qpos[0] = 0.5  # state an env set up before sharing is kept
     assert share_mujoco_model(shared) == 3
+    assert shared[2].unwrapped.data.qpos[0] == 0.5
     assert len({id(env.unwrapped.model) for env in shared}) == 1
     assert len({id(env.unwrapped.data) for env in shared}) == 3
     # Interleaved steps: a state that leaked between the envs would show.
