@@ -67,7 +67,7 @@ class CollectorConfig:
         "precedence when the machine is busy (no clear gain measured at UTD 1 on 2 cores)", 0
     )
     share_model: bool = doc(
-        "the MuJoCo envs of a worker share one MjModel, each with its own MjData (a quarter less time a step "
+        "the MuJoCo envs of a worker share one MjModel, each with its own MjData (a fifth less CPU a frame "
         "at 256 envs); false for envs that change their model while they run", True
     )
     max_worker_restarts: int = doc("worker failures survived (the workers restart); one more stops the run", 3)
