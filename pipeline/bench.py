@@ -264,7 +264,10 @@ def bench_end_to_end(
     worker (the default), TorchRL's per-step cost, about 0.9 ms of worker CPU a frame here, is
     taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs.
     ``compile``: the compiled learner, against the compiled learner alone (its compilation, a
-    few seconds from Inductor's cache, counts in the run)."""
+    few seconds from Inductor's cache, counts in the run). The steady rates, over the middle half
+    of the frames, leave out the start-up, the compilation and the last batches, which the learner
+    trains with the workers stopped: the learner alone and Stable-Baselines3 are timed after
+    their warm-up too."""
     from pipeline.config import compose
     from pipeline.train import train
 
@@ -278,8 +281,9 @@ def bench_end_to_end(
             f"compile={str(compile).lower()}",
         ])
         summary = train(cfg)
-    keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "utd_ratio", "weight_push_ms_median",
-            "weight_push_ms_p95", "policy_lag_mean", "learner_threads")
+    keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "env_frames_per_s_steady",
+            "updates_per_s_steady", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean",
+            "learner_threads")
     result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers, "envs_per_worker": envs_per_worker,
               "compiled": compile, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
@@ -290,6 +294,7 @@ def bench_end_to_end(
     result["learner_only_same_threads_updates_per_s"] = after
     result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / after
     result["fraction_of_learner_only_around"] = summary["updates_per_s"] / ((before + after) / 2)
+    result["fraction_of_learner_only_around_steady"] = summary["updates_per_s_steady"] / ((before + after) / 2)
     result["fraction_of_learner_only_learning"] = summary["updates_per_s_learning"] / learner_rate
     return result
 
@@ -307,10 +312,13 @@ def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
         f"learner alone right before and after on the run's {e2e['learner_threads']} thread(s) ({e2e['learner_only_before_updates_per_s']:.1f} and "
         f"{e2e['learner_only_same_threads_updates_per_s']:.1f}); "
         f"since its first update {e2e['updates_per_s_learning']:.1f} updates/s = "
-        f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; weight push median "
+        f"{100 * e2e['fraction_of_learner_only_learning']:.0f}% of the learner-only; over the middle half of its "
+        f"frames {e2e['updates_per_s_steady']:.1f} updates/s = {100 * e2e['fraction_of_learner_only_around_steady']:.0f}% "
+        f"of the learner alone around it; weight push median "
         f"{e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
         f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
-        + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that" if sb3
+        + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that "
+           f"({e2e['vs_sb3_steady']:.2f}× over the middle half)" if sb3
            else "Stable-Baselines3: full runs only" if quick else "Stable-Baselines3 not installed")
     )
 
@@ -498,6 +506,7 @@ def main(argv: list[str]) -> int:
             report[name] = e2e
             e2e["sb3_sac_steps_per_s"] = sb3
             e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
+            e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))

@@ -176,6 +176,10 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     lags: list[float] = []  # versions between the learner and the policy that acted, per batch
     rates = {"env_frames_per_s": 0.0, "updates_per_s": 0.0, "updates_per_s_learning": 0.0, "utd_ratio": 0.0}
     learning_start: tuple[float, int] | None = None  # (time, updates) at this session's first update
+    # Where this session passes a quarter and three quarters of its frames: the steady rate between
+    # them leaves out the start-up, a compilation and the last batches the learner trains alone.
+    quarters = [start_frames + (cfg.total_frames - start_frames) * k // 4 for k in (1, 3)]
+    marks: list[tuple[float, int, int]] = []  # (time, frames, updates) at each mark
     meter = StatsMeter()
     train_returns: list[float] = []
     previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -208,6 +212,8 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                     inserted = replay_buffer.frames_seen - inserted_before
                     lost = max(0, gate.claimed - inserted - num_workers * fpb)
                     gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
+                    if len(marks) < len(quarters) and progress.frames >= quarters[len(marks)]:
+                        marks.append((time.monotonic(), progress.frames, learner.updates))
                     elapsed = time.monotonic() - start
                     learning = time.monotonic() - learning_start[0] if learning_start else 0.0
                     rates = {
@@ -286,6 +292,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         "learner_threads": threads,
         "wall_time_s": progress.wall_time_s,
         **rates,
+        **_steady_rates(marks),
         "eval_return_mean": progress.eval_return_mean,
         "eval_return_std": progress.eval_return_std,
         "policy_version": learner.version,
@@ -347,6 +354,15 @@ def _seed(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
+
+
+def _steady_rates(marks: list[tuple[float, int, int]]) -> dict:
+    """Frames and updates per second between the quarter marks (NaN when the run did not pass
+    both, or passed them in one batch)."""
+    if len(marks) < 2 or marks[1][0] <= marks[0][0]:
+        return {"env_frames_per_s_steady": float("nan"), "updates_per_s_steady": float("nan")}
+    (t0, f0, u0), (t1, f1, u1) = marks
+    return {"env_frames_per_s_steady": (f1 - f0) / (t1 - t0), "updates_per_s_steady": (u1 - u0) / (t1 - t0)}
 
 
 def _log_train(logger, frames: int, stats: dict, rates: dict, lag: dict, buffer_size: int) -> None:

@@ -18,7 +18,7 @@ TESTS = Path(__file__).resolve().parent
 SUMMARY_KEYS = {
     "algo", "env", "frames", "updates", "wall_time_s", "env_frames_per_s",
     "updates_per_s", "utd_ratio", "eval_return_mean", "eval_return_std", "learner_threads",
-    "updates_per_s_learning",
+    "updates_per_s_learning", "updates_per_s_steady", "env_frames_per_s_steady",
 }
 #: Small networks and short runs: past learning_starts, so updates really run.
 FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200"]

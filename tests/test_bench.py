@@ -25,6 +25,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
     assert e2e["learner_threads"] >= 1 and e2e["learner_only_same_threads_updates_per_s"] > 0
     assert e2e["learner_only_before_updates_per_s"] > 0 and e2e["fraction_of_learner_only_around"] > 0
+    assert e2e["updates_per_s_steady"] > 0 and e2e["fraction_of_learner_only_around_steady"] > 0
     assert "simulator limit" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.png").stat().st_size > 10_000
 

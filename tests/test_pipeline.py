@@ -80,6 +80,7 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert summary["updates"] >= 700, "learning must start after init_random_frames"
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["updates_per_s_learning"] > summary["updates_per_s"], "the same updates in less time: no start-up"
+    assert summary["updates_per_s_steady"] > 0 and summary["env_frames_per_s_steady"] > 0, "both quarter marks passed"
     assert summary["buffer_size"] == summary["frames"]
     assert summary["policy_version"] >= 7
     # TorchRL's collector sets the learner to cores − workers threads; ours keeps them, or takes `threads`.
