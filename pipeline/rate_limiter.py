@@ -47,6 +47,10 @@ class InsertGate:
     collector's ``pre_collect_hook``. ``close()`` releases every waiting worker for shutdown.
     """
 
+    #: A waiting worker looks again after 1 ms, then ever less often, up to every 20 ms: at UTD 1
+    #: the workers wait most of the time, and each look takes a learner core for a moment.
+    FIRST_PAUSE_S, MAX_PAUSE_S = 0.001, 0.02
+
     def __init__(self, path: Path, frames_per_batch: int, limit: int, claimed: int = 0):
         self.path = Path(path)
         self.frames_per_batch = frames_per_batch
@@ -63,13 +67,15 @@ class InsertGate:
         return self._state
 
     def __call__(self) -> None:
+        pause = self.FIRST_PAUSE_S
         while True:
             if self.state[0] < 0:  # closing: let the worker reach the stop message first
                 time.sleep(0.5)
                 return
             if self.try_claim():
                 return
-            time.sleep(0.002)
+            time.sleep(pause)
+            pause = min(2 * pause, self.MAX_PAUSE_S)
 
     def try_claim(self) -> bool:
         """Claim one batch if the limit allows it, without waiting (the Ray backend's learner
