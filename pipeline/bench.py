@@ -317,7 +317,8 @@ def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
         f"of the learner alone around it; weight push median "
         f"{e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
         f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
-        + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s, ours {e2e['vs_sb3']:.2f}× that "
+        + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s (before and after the runs: "
+           f"{' and '.join(f'{x:.1f}' for x in e2e['sb3_sac_steps_per_s_before_after'])}), ours {e2e['vs_sb3']:.2f}× that "
            f"({e2e['vs_sb3_steady']:.2f}× over the middle half)" if sb3
            else "Stable-Baselines3: full runs only" if quick else "Stable-Baselines3 not installed")
     )
@@ -495,16 +496,23 @@ def main(argv: list[str]) -> int:
             ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
             return ours[0].updates_per_s if ours else float("nan")
 
+        # Stable-Baselines3 right before and right after the runs (full runs only, 30-45 s each
+        # here): their mean brackets them, as the learner alone does each run.
+        sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
         runs = {"end_to_end": bench_end_to_end(args.env, 1000 if args.quick else 4000, rate(False))}
         if not args.quick:
             runs["end_to_end_batched"] = bench_end_to_end(args.env, 4000, rate(False), envs_per_worker=BATCHED_ENVS)
             runs["end_to_end_compiled"] = bench_end_to_end(
                 args.env, 4000, rate(True), envs_per_worker=BATCHED_ENVS, compile=True
             )
-        sb3 = None if args.quick else bench_sb3(args.env, 2000)  # a minute at ~20 steps/s: full runs only
+        if sb3_runs and sb3_runs[0] is not None:
+            settle()
+            sb3_runs.append(bench_sb3(args.env, 2000))
+        sb3 = statistics.mean(sb3_runs) if sb3_runs and sb3_runs[0] is not None else None
         for name, e2e in runs.items():
             report[name] = e2e
             e2e["sb3_sac_steps_per_s"] = sb3
+            e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs if sb3 else None
             e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
             e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
