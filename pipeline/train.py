@@ -357,8 +357,7 @@ def _seed(seed: int) -> None:
 
 
 def _steady_rates(marks: list[tuple[float, int, int]]) -> dict:
-    """Frames and updates per second between the quarter marks (NaN when the run did not pass
-    both, or passed them in one batch)."""
+    """Frames and updates per second between the quarter marks (NaN unless the run passed both)."""
     if len(marks) < 2 or marks[1][0] <= marks[0][0]:
         return {"env_frames_per_s_steady": float("nan"), "updates_per_s_steady": float("nan")}
     (t0, f0, u0), (t1, f1, u1) = marks
