@@ -301,6 +301,8 @@ def bench_end_to_end(
 
 #: The end-to-end run's second collector shape: a vector env of this many envs per worker.
 BATCHED_ENVS = 4
+#: Frames of a full run's end-to-end runs: the steady half of 4,000 lasted 11 s at 175 updates/s.
+E2E_FRAMES = 8000
 
 
 def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
@@ -499,11 +501,12 @@ def main(argv: list[str]) -> int:
         # Stable-Baselines3 right before and right after the runs (full runs only, 30-45 s each
         # here): their mean brackets them, as the learner alone does each run.
         sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
-        runs = {"end_to_end": bench_end_to_end(args.env, 1000 if args.quick else 4000, rate(False))}
+        frames = 1000 if args.quick else E2E_FRAMES
+        runs = {"end_to_end": bench_end_to_end(args.env, frames, rate(False))}
         if not args.quick:
-            runs["end_to_end_batched"] = bench_end_to_end(args.env, 4000, rate(False), envs_per_worker=BATCHED_ENVS)
+            runs["end_to_end_batched"] = bench_end_to_end(args.env, frames, rate(False), envs_per_worker=BATCHED_ENVS)
             runs["end_to_end_compiled"] = bench_end_to_end(
-                args.env, 4000, rate(True), envs_per_worker=BATCHED_ENVS, compile=True
+                args.env, frames, rate(True), envs_per_worker=BATCHED_ENVS, compile=True
             )
         if sb3_runs and sb3_runs[0] is not None:
             settle()
