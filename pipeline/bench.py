@@ -511,11 +511,13 @@ def main(argv: list[str]) -> int:
         if sb3_runs and sb3_runs[0] is not None:
             settle()
             sb3_runs.append(bench_sb3(args.env, 2000))
-        sb3 = statistics.mean(sb3_runs) if sb3_runs and sb3_runs[0] is not None else None
+        else:  # --quick, or Stable-Baselines3 not installed
+            sb3_runs = []
+        sb3 = statistics.mean(sb3_runs) if sb3_runs else None
         for name, e2e in runs.items():
             report[name] = e2e
             e2e["sb3_sac_steps_per_s"] = sb3
-            e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs if sb3 else None
+            e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs or None
             e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
             e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
