@@ -523,7 +523,7 @@ def main(argv: list[str]) -> int:
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
-        frames = 1000 if args.quick else 4000
+        frames = 1000 if args.quick else E2E_FRAMES  # the process run it is compared with
         settle()
         e2e = report.get("end_to_end") or bench_end_to_end(args.env, frames, rate)
         ray_e2e = bench_end_to_end(args.env, frames, rate, backend="ray")
