@@ -268,24 +268,26 @@ def bench_end_to_end(
     of the frames, leave out the start-up, the compilation and the last batches, which the learner
     trains with the workers stopped: the learner alone and Stable-Baselines3 are timed after
     their warm-up too."""
-    from pipeline.config import compose
+    from pipeline.config import CollectorConfig, compose
     from pipeline.train import train
 
     settle()
     before = _learner_alone(torch.get_num_threads(), compile)  # the threads train() takes under threads=0
+    default_fpb = CollectorConfig().frames_per_batch
+    fpb = -(-default_fpb // envs_per_worker) * envs_per_worker  # the default, rounded up to whole steps
     with tempfile.TemporaryDirectory() as tmp:
         cfg = compose([
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
             f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
-            f"compile={str(compile).lower()}",
+            f"collector.frames_per_batch={fpb}", f"compile={str(compile).lower()}",
         ])
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "env_frames_per_s_steady",
             "updates_per_s_steady", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean",
             "learner_threads")
     result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers, "envs_per_worker": envs_per_worker,
-              "compiled": compile, "frames": frames, **{k: summary[k] for k in keys},
+              "frames_per_batch": fpb, "compiled": compile, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
     settle()
@@ -299,8 +301,10 @@ def bench_end_to_end(
     return result
 
 
-#: The end-to-end run's second collector shape: a vector env of this many envs per worker.
-BATCHED_ENVS = 4
+#: The end-to-end runs' batched collector shape: a vector env of this many envs per worker. At 32
+#: the compiled learner ran 14% faster over the whole run than at 4, and 17% over the middle half
+#: (5 interleaved pairs, 8,000 frames): each frame costs the workers less of the learner's cores.
+BATCHED_ENVS = 32
 #: Frames of a full run's end-to-end runs: the steady half of 4,000 lasted 11 s at 175 updates/s.
 E2E_FRAMES = 8000
 
