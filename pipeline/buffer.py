@@ -207,6 +207,28 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
     )
 
 
+class BatchesAhead:
+    """The learner's batches, ``batch_size`` rows each, cut from one sample of several.
+
+    Uniform sampling with replacement draws each batch independently of the others, so the
+    batches of one sample differ from batches drawn in turn only in missing the frames written
+    in the meantime: at UTD 1, as many frames as there are batches in the sample. The buffer's
+    own ``batch_size`` sets how many rows one sample gathers: 8 batches of 256 HalfCheetah
+    frames (14 keys, 8,000 frames in the buffer) cost 49 µs a batch here, against 205 µs for a
+    sample each.
+    """
+
+    def __init__(self, replay_buffer: ReplayBuffer, batch_size: int):
+        self.replay_buffer = replay_buffer
+        self.batch_size = batch_size
+        self._ahead: list[TensorDictBase] = []
+
+    def __call__(self) -> TensorDictBase:
+        if not self._ahead:
+            self._ahead = list(reversed(self.replay_buffer.sample().split(self.batch_size)))
+        return self._ahead.pop()
+
+
 def written_since(replay_buffer: FrameReplayBuffer, start: int) -> tuple[TensorDictBase | None, int]:
     """The frames written from write count ``start`` on (at most a buffer's worth; None if none),
     and the write count they end at.

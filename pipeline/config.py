@@ -78,6 +78,10 @@ class CollectorConfig:
 @dataclass
 class ReplayConfig:
     capacity: int = doc("replay buffer capacity |D| in transitions", 1_000_000)
+    sample_ahead: int = doc(
+        "batches the learner's one sample of the buffer gathers, handed out in turn (each still uniform "
+        "over the buffer; a gather per batch cost 4× the CPU here)", 8
+    )
 
 
 @dataclass
@@ -197,6 +201,7 @@ def validate(c: TrainConfig) -> None:
         "collector.envs_per_worker": c.collector.envs_per_worker,
         "collector.frames_per_batch": c.collector.frames_per_batch,
         "replay.capacity": c.replay.capacity,
+        "replay.sample_ahead": c.replay.sample_ahead,
         "publish_every": c.publish_every,
         "eval_every": c.eval_every,
         "eval_episodes": c.eval_episodes,

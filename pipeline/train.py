@@ -35,7 +35,7 @@ from tqdm import tqdm
 from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
 from collectors.factory import ProcessWorkers, make_collector
 from collectors.supervisor import WorkerFailure
-from pipeline.buffer import WriteLockLost, episode_returns, make_replay_buffer, written_since
+from pipeline.buffer import BatchesAhead, WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
 from pipeline.config import TrainConfig
@@ -111,8 +111,10 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     learner = make_learner(cfg, make_loss(cfg, info))
     policy = make_worker_policy(cfg, info, learner)
     replay_buffer = make_replay_buffer(
-        cfg.replay.capacity, cfg.algo.batch_size, run_dir / "buffer", lock_timeout=cfg.collector.timeout_s
+        cfg.replay.capacity, cfg.algo.batch_size * cfg.replay.sample_ahead, run_dir / "buffer",
+        lock_timeout=cfg.collector.timeout_s,
     )
+    sample = BatchesAhead(replay_buffer, cfg.algo.batch_size)
     checkpointer = Checkpointer(run_dir / "checkpoints")
     progress = Progress()
     lost_on_resume = 0
@@ -198,7 +200,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                     for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                         if learning_start is None:
                             learning_start = (time.monotonic(), learner.updates)
-                        batch = workers.on_buffer(replay_buffer.sample)
+                        batch = workers.on_buffer(sample)
                         meter.add(learner.update(batch))
                         if learner.updates % cfg.publish_every == 0:
                             pushed = time.perf_counter()

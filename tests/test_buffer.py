@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict
 
-from pipeline.buffer import make_replay_buffer
+from pipeline.buffer import BatchesAhead, make_replay_buffer
 
 ENVS, STEPS = 4, 5
 
@@ -95,3 +95,19 @@ def test_a_sampled_index_reads_what_tensordict_indexing_reads(tmp_path):
     assert len(rb.sample()) == 8
     with pytest.raises((IndexError, RuntimeError)):  # a row allocated but never written
         rb.storage.get(torch.tensor([ENVS * STEPS]))
+
+
+def test_the_learner_batches_are_cut_from_one_sample_of_several(tmp_path):
+    """``replay.sample_ahead``: one gather serves that many updates, each batch its own rows."""
+    rb = make_replay_buffer(1000, 4 * 8, tmp_path / "rb")
+    rb.extend(TensorDict({"observation": torch.arange(500.0)[:, None]}, [500]))
+    samples = []
+    original = rb.sample
+    rb.sample = lambda: samples.append(1) or original()
+    sample = BatchesAhead(rb, 8)
+    batches = [sample() for _ in range(5)]
+    assert len(samples) == 2  # the fifth batch starts the second sample
+    assert all(b.batch_size == (8,) for b in batches)
+    rows = [tuple(b["observation"].flatten().tolist()) for b in batches[:4]]
+    assert len(set(rows)) == 4  # four different batches, not one handed out four times
+    assert all(0 <= x < 500 for r in rows for x in r)

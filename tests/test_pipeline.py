@@ -26,6 +26,7 @@ from helpers import SUMMARY_KEYS, children, run
         ("total_frames=0", "total_frames"),
         ("algo.batch_size=-1", "algo.batch_size"),
         ("replay.capacity=100", "algo.batch_size"),
+        ("replay.sample_ahead=0", "replay.sample_ahead"),
         ("loss=no_such_pkg.mod:Loss", "loss"),
         ("loss=torch.nn:Linear", "loss"),
         ("threads=-1", "threads"),
