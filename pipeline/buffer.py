@@ -215,17 +215,22 @@ class BatchesAhead:
     in the meantime: at UTD 1, as many frames as there are batches in the sample. The buffer's
     own ``batch_size`` sets how many rows one sample gathers: 8 batches of 256 HalfCheetah
     frames (14 keys, 8,000 frames in the buffer) cost 49 µs a batch here, against 205 µs for a
-    sample each.
+    sample each. On a GPU ``device``, the sample moves there whole, one copy per key for all
+    its batches rather than one per key and batch.
     """
 
-    def __init__(self, replay_buffer: ReplayBuffer, batch_size: int):
+    def __init__(self, replay_buffer: ReplayBuffer, batch_size: int, device: torch.device | None = None):
         self.replay_buffer = replay_buffer
         self.batch_size = batch_size
+        self.device = device if device is not None and device.type != "cpu" else None
         self._ahead: list[TensorDictBase] = []
 
     def __call__(self) -> TensorDictBase:
         if not self._ahead:
-            self._ahead = list(reversed(self.replay_buffer.sample().split(self.batch_size)))
+            sample = self.replay_buffer.sample()
+            if self.device is not None:
+                sample = sample.to(self.device, non_blocking=True)
+            self._ahead = list(reversed(sample.split(self.batch_size)))
         return self._ahead.pop()
 
 

@@ -19,11 +19,19 @@ MARKER = "COMPLETE"
 
 
 def rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """Every generator a run draws from; on a GPU the learner's noise comes from CUDA's (read
+    only once CUDA is in use: a CPU run on a GPU machine starts no CUDA context for it)."""
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda")  # absent when saved without CUDA
+    if cuda is not None and torch.cuda.is_initialized() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
 
@@ -70,7 +78,9 @@ class Checkpointer:
 
 
 def load_state(path: Path) -> dict:
-    return torch.load(path / "state.pt", weights_only=False)
+    """On the CPU whatever device saved it: a checkpoint from a GPU run loads on a machine
+    without one, and ``load_state_dict`` copies it onto the learner's device."""
+    return torch.load(path / "state.pt", map_location="cpu", weights_only=False)
 
 
 def _fsync_dir(path: Path) -> None:

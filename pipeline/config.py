@@ -250,8 +250,23 @@ def validate(c: TrainConfig) -> None:
         )
     if c.device not in ("auto", "cpu", "cuda") and not c.device.startswith("cuda:"):
         raise ConfigError(f"device: {c.device!r}; accepted: auto, cpu, cuda, cuda:N")
+    if c.device.startswith("cuda"):
+        _check_cuda(c.device)
     if c.loss:
         load_loss_class(c.loss)
+
+
+def _check_cuda(device: str) -> None:
+    """A CUDA device torch cannot reach fails here in one line, not in the first ``.to()``."""
+    import torch
+
+    index = device.partition(":")[2]
+    if index and not index.isdigit():
+        raise ConfigError(f"device: {device!r}; accepted: auto, cpu, cuda, cuda:N")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"device: {device!r}, but torch {torch.__version__} sees no CUDA device (device=auto takes the CPU)")
+    if index and int(index) >= torch.cuda.device_count():
+        raise ConfigError(f"device: {device!r}, but torch sees {torch.cuda.device_count()} CUDA device(s)")
 
 
 def load_loss_class(spec: str) -> type:

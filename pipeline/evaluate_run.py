@@ -16,7 +16,7 @@ def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, flo
     saved = run_dir / "config.yaml"
     if not saved.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
-    cfg = compose([], base=saved)
+    cfg = compose(["device=cpu"], base=saved)  # eval acts on the CPU, wherever the run trained
     path = Checkpointer(run_dir / "checkpoints").latest()
     if path is None:
         raise FileNotFoundError(f"eval: no complete checkpoint under {run_dir / 'checkpoints'}")

@@ -93,9 +93,11 @@ class Learner:
             # learning grid) ran the rest eager, with only a warning.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
             # Inductor's own CPU randn (counter-based, element by element) took 0.5 ms of a SAC
-            # update for 3k normals: the eager generator is called instead. On CPU the graph's
-            # wrapper is C++, not Python: SAC at B=256 on 2 threads, 180 → 190 updates/s.
-            options = {"fallback_random": True, "cpp_wrapper": device.type == "cpu"}
+            # update for 3k normals: the eager generator is called instead (on a GPU, Inductor's
+            # fuses into the kernels). On CPU the graph's wrapper is C++, not Python: SAC at
+            # B=256 on 2 threads, 180 → 190 updates/s.
+            cpu = device.type == "cpu"
+            options = {"fallback_random": cpu, "cpp_wrapper": cpu}
             self.forward = torch.compile(loss, options=options)
         self.updates = 0
         self.version = 0

@@ -114,7 +114,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         cfg.replay.capacity, cfg.algo.batch_size * cfg.replay.sample_ahead, run_dir / "buffer",
         lock_timeout=cfg.collector.timeout_s,
     )
-    sample = BatchesAhead(replay_buffer, cfg.algo.batch_size)
+    sample = BatchesAhead(replay_buffer, cfg.algo.batch_size, learner.device)
     checkpointer = Checkpointer(run_dir / "checkpoints")
     progress = Progress()
     lost_on_resume = 0

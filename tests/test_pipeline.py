@@ -31,6 +31,8 @@ from helpers import SUMMARY_KEYS, children, run
         ("loss=torch.nn:Linear", "loss"),
         ("threads=-1", "threads"),
         ("collector.nice=20", "collector.nice"),
+        ("device=cuda:x", "device"),
+        ("device=cuda:99", "device"),  # with CUDA or without
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
@@ -135,6 +137,11 @@ def test_readme_custom_loss_example_trains(tmp_path, monkeypatch):
 def test_eval_command_prints_mean_and_std(tmp_path, capsys):
     summary = run(tmp_path, "total_frames=600", "eval_every=10000")
     assert main(["eval", summary["run_dir"], "--episodes", "2"]) == 0
+    assert "±" in capsys.readouterr().out
+    # A run trained on a GPU evaluates on the CPU, on a machine with no GPU too.
+    saved = Path(summary["run_dir"]) / "config.yaml"
+    saved.write_text(saved.read_text().replace("device: auto", "device: cuda"))
+    assert main(["eval", summary["run_dir"], "--episodes", "1"]) == 0
     assert "±" in capsys.readouterr().out
 
 
