@@ -8,6 +8,7 @@ that names the worker and its original exception, then restarts the collector.
 
 from __future__ import annotations
 
+import multiprocessing
 import queue
 import signal
 import time
@@ -96,6 +97,35 @@ def supervised(collector, fault_dir: Path, batch_timeout: float):
             finally:
                 signal.setitimer(signal.ITIMER_REAL, 0)
             yield batch
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def started(make, timeout: float):
+    """``make()``, a collector's constructor, which spawns the workers and waits for each to
+    report it is ready, as a ``WorkerFailure`` when a worker dies then or none reports within
+    ``timeout`` s (TorchRL waits forever on a stopped one). The processes it spawned are killed
+    on any exit but success, a Ctrl-C included. Cut by SIGALRM, so this runs in the main thread."""
+    before = set(multiprocessing.active_children())
+    previous = signal.signal(signal.SIGALRM, _no_batch)
+    _NoBatch.fired = False
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        return make()
+    except BaseException as err:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        spawned = [proc for proc in multiprocessing.active_children() if proc not in before]
+        for proc in spawned:
+            proc.kill()
+        for proc in spawned:
+            proc.join(timeout=5)
+        if _NoBatch.fired:
+            raise WorkerFailure(-1, f"the workers did not start within {timeout:g} s") from None
+        if not isinstance(err, Exception):  # Ctrl-C, SIGTERM
+            raise
+        first_line = (str(err).splitlines() or [""])[0]
+        raise WorkerFailure(-1, f"the workers failed to start ({type(err).__name__}: {first_line})") from err
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)

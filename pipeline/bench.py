@@ -327,7 +327,25 @@ def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
            f"{' and '.join(f'{x:.1f}' for x in e2e['sb3_sac_steps_per_s_before_after'])}), ours {e2e['vs_sb3']:.2f}× that "
            f"({e2e['vs_sb3_steady']:.2f}× over the middle half)" if sb3
            else "Stable-Baselines3: full runs only" if quick else "Stable-Baselines3 not installed")
+        + (_rounds_line(e2e["rounds"]) if "rounds" in e2e else "")
     )
+
+
+def _rounds_line(rounds: list[dict]) -> str:
+    def each(key: str, form: str) -> str:
+        return ", ".join(form.format(r[key]) for r in rounds)
+
+    line = (f"; the median of {len(rounds)} rounds by the steady rate: steady updates/s "
+            f"{each('updates_per_s_steady', '{:.1f}')}, steady vs the learner alone around it "
+            f"{each('fraction_of_learner_only_around_steady', '{:.0%}')}")
+    return line + (f", vs SB3 steady {each('vs_sb3_steady', '{:.2f}×')}" if rounds[0]["vs_sb3_steady"] else "")
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run of median steady rate (the lower one of an even count), with every run's record
+    under ``rounds`` when there are several."""
+    middle = sorted(runs, key=lambda r: r["updates_per_s_steady"])[(len(runs) - 1) // 2]
+    return {**middle, "rounds": [dict(r) for r in runs]} if len(runs) > 1 else middle
 
 
 def _learner_alone(threads: int, compile: bool = False) -> float:
@@ -462,9 +480,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
                         help="comma-separated; also ray (the Ray backend, needs .[ray])")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats: must be >= 1, got {args.repeats}")
     if args.threads:
         torch.set_num_threads(args.threads)
     parts = set(args.parts.split(","))
@@ -502,28 +524,31 @@ def main(argv: list[str]) -> int:
             ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
             return ours[0].updates_per_s if ours else float("nan")
 
-        # Stable-Baselines3 right before and right after the runs (full runs only, 30-45 s each
-        # here): their mean brackets them, as the learner alone does each run.
+        setups = {"end_to_end": {}}
+        if not args.quick:
+            setups["end_to_end_batched"] = {"envs_per_worker": BATCHED_ENVS}
+            setups["end_to_end_compiled"] = {"envs_per_worker": BATCHED_ENVS, "compile": True}
+        # Stable-Baselines3 right before the runs and after each round of them (full runs only,
+        # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
         sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
         frames = 1000 if args.quick else E2E_FRAMES
-        runs = {"end_to_end": bench_end_to_end(args.env, frames, rate(False))}
-        if not args.quick:
-            runs["end_to_end_batched"] = bench_end_to_end(args.env, frames, rate(False), envs_per_worker=BATCHED_ENVS)
-            runs["end_to_end_compiled"] = bench_end_to_end(
-                args.env, frames, rate(True), envs_per_worker=BATCHED_ENVS, compile=True
-            )
-        if sb3_runs and sb3_runs[0] is not None:
-            settle()
-            sb3_runs.append(bench_sb3(args.env, 2000))
-        else:  # --quick, or Stable-Baselines3 not installed
+        rounds: dict[str, list[dict]] = {name: [] for name in setups}
+        for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
+            for name, kwargs in setups.items():
+                rounds[name].append(bench_end_to_end(args.env, frames, rate(kwargs.get("compile", False)), **kwargs))
+            if sb3_runs and sb3_runs[0] is not None:
+                settle()
+                sb3_runs.append(bench_sb3(args.env, 2000))
+        if not sb3_runs or sb3_runs[0] is None:  # --quick, or Stable-Baselines3 not installed
             sb3_runs = []
         sb3 = statistics.mean(sb3_runs) if sb3_runs else None
-        for name, e2e in runs.items():
-            report[name] = e2e
-            e2e["sb3_sac_steps_per_s"] = sb3
-            e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs or None
-            e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
-            e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
+        for name, runs in rounds.items():
+            for e2e in runs:
+                e2e["sb3_sac_steps_per_s"] = sb3
+                e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs or None
+                e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
+                e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
+            report[name] = e2e = _median_run(runs)
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))

@@ -6,6 +6,7 @@ writes in place, so it only ever writes into the temporary folder). The last ``k
 
 from __future__ import annotations
 
+import logging
 import os
 import random
 import shutil
@@ -16,6 +17,7 @@ import torch
 from torchrl.data import ReplayBuffer
 
 MARKER = "COMPLETE"
+log = logging.getLogger(__name__)
 
 
 def rng_state() -> dict:
@@ -69,6 +71,17 @@ class Checkpointer:
     def latest(self) -> Path | None:
         done = self.complete()
         return done[-1] if done else None
+
+    def load_latest(self) -> tuple[Path, dict]:
+        """The newest complete checkpoint whose state loads, and that state. One that does not
+        load (a disk error, a file cut short by hand) is skipped for the one before, with a
+        warning: a run resumes or evaluates from what is intact."""
+        for path in reversed(self.complete()):
+            try:
+                return path, load_state(path)
+            except Exception as err:  # torch.load fails in many ways on a damaged file
+                log.warning("checkpoint %s does not load (%s: %s); taking the one before", path, type(err).__name__, err)
+        raise FileNotFoundError(f"no complete checkpoint that loads under {self.root}")
 
     def _prune(self) -> None:
         for old in self.complete()[: -self.keep]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from collectors.envs import inspect_env, make_env
 from pipeline.builder import make_learner, make_loss
-from pipeline.checkpoint import Checkpointer, load_state
+from pipeline.checkpoint import Checkpointer
 from pipeline.config import compose
 from pipeline.evaluation import evaluate
 
@@ -17,12 +17,13 @@ def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, flo
     if not saved.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
     cfg = compose(["device=cpu"], base=saved)  # eval acts on the CPU, wherever the run trained
-    path = Checkpointer(run_dir / "checkpoints").latest()
-    if path is None:
-        raise FileNotFoundError(f"eval: no complete checkpoint under {run_dir / 'checkpoints'}")
+    try:
+        _, state = Checkpointer(run_dir / "checkpoints").load_latest()
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"eval: {err}") from None
     info = inspect_env(cfg.env)
     learner = make_learner(cfg, make_loss(cfg, info))
-    learner.load_state_dict(load_state(path)["learner"])
+    learner.load_state_dict(state["learner"])
     actor = copy.deepcopy(learner.loss.actor_network).cpu()
     learner.load_actor(actor)
     env = make_env(cfg.env)

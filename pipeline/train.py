@@ -13,7 +13,9 @@ most two batches per worker beyond the ratio and nothing past ``total_frames`` (
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import fcntl
 import json
 import logging
 import math
@@ -34,11 +36,11 @@ from tqdm import tqdm
 
 from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
 from collectors.factory import ProcessWorkers, make_collector
-from collectors.supervisor import WorkerFailure
+from collectors.supervisor import WorkerFailure, started
 from pipeline.buffer import BatchesAhead, WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
-from pipeline.checkpoint import Checkpointer, load_state, set_rng_state
-from pipeline.config import TrainConfig
+from pipeline.checkpoint import Checkpointer, set_rng_state
+from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import policy_lag
 from pipeline.rate_limiter import InsertGate, SamplesPerInsert
@@ -46,8 +48,41 @@ from pipeline.rate_limiter import InsertGate, SamplesPerInsert
 log = logging.getLogger("offpolicy")
 
 
-class Terminated(Exception):
-    """SIGTERM, raised in the main thread so that the loop ends like on Ctrl-C."""
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP, raised in the main thread so that the loop ends like on Ctrl-C. Not an
+    ``Exception``: code that catches those (dynamo's compiler does) lets it through."""
+
+
+class StopSignals:
+    """SIGINT, SIGTERM and SIGHUP stop the run, from its first worker's start to its summary.
+
+    While ``armed``, the first signal raises (``KeyboardInterrupt`` or ``Terminated``) and
+    disarms; while disarmed, a signal is only noted, so that the workers' shutdown, the final
+    checkpoint and the summary run to their end. ``code`` is the exit code it asks for.
+    """
+
+    CODES = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
+
+    def __init__(self):
+        self.code, self.armed, self._previous = 0, True, {}
+
+    def __enter__(self) -> "StopSignals":
+        for signum in self.CODES:
+            self._previous[signum] = signal.signal(signum, self._on_signal)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _on_signal(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        if not self.armed:
+            log.warning("%s: the run is stopping already; it ends after its final checkpoint", name)
+            self.code = self.code or self.CODES[signum]
+            return
+        self.armed, self.code = False, self.code or self.CODES[signum]
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(name)
 
 
 class StatsMeter:
@@ -104,7 +139,34 @@ def train(cfg: TrainConfig) -> dict:
 
 def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     run_dir = Path(cfg.resume or cfg.run_dir or default_run_dir(cfg))
-    run_dir.mkdir(parents=True, exist_ok=True)
+    resumed = None
+    if cfg.resume:  # before the folder is touched: a resume that cannot start changes nothing
+        try:
+            resumed = Checkpointer(run_dir / "checkpoints").load_latest()
+        except FileNotFoundError as err:
+            raise ConfigError(f"resume: {err}") from None
+    with _claim(run_dir):
+        return _session(cfg, info, run_dir, resumed)
+
+
+@contextlib.contextmanager
+def _claim(run_dir: Path):
+    """The run folder, created and locked for this process: a second training into the same
+    folder would share its gate and wipe its buffer, so it stops in one line instead."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        lock = open(run_dir / ".lock", "a")
+    except OSError as err:
+        raise ConfigError(f"run_dir: cannot write to {str(run_dir)!r} ({err.strerror or err})") from None
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(f"run_dir: {str(run_dir)!r} is in use by another training") from None
+        yield
+
+
+def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path, dict] | None) -> dict:
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
     _seed(cfg.seed)
 
@@ -118,8 +180,8 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     checkpointer = Checkpointer(run_dir / "checkpoints")
     progress = Progress()
     lost_on_resume = 0
-    if cfg.resume:
-        progress = _restore(checkpointer, learner, replay_buffer, policy)
+    if resumed is not None:
+        progress = _restore(*resumed, learner, replay_buffer, policy)
         lost_on_resume = _frames_lost(run_dir / "insert_gate", progress.frames)
     limiter = SamplesPerInsert(cfg.utd_ratio, max(cfg.init_random_frames, cfg.algo.batch_size))
     eval_actor = copy.deepcopy(policy.module[0])
@@ -154,20 +216,20 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers
 
-            started = RayWorkers(
+            workers = RayWorkers(
                 cfg.env, policy, replay_buffer, gate, shape,
                 batch_timeout=cfg.collector.batch_timeout_s, cpus_per_worker=cfg.ray.cpus_per_worker,
             )
         else:
-            processes = make_collector(
-                cfg.env, policy, replay_buffer, shape, fault_dir=fault_dir, timeout=cfg.collector.timeout_s,
-                pre_collect_hook=gate,
+            processes = started(
+                partial(make_collector, cfg.env, policy, replay_buffer, shape, fault_dir=fault_dir,
+                        timeout=cfg.collector.timeout_s, pre_collect_hook=gate),
+                cfg.collector.batch_timeout_s,
             )
-            started = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
+            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
         torch.set_num_threads(threads)
-        return started
+        return workers
 
-    workers = start_workers()
     inserted_before = replay_buffer.frames_seen - progress.frames
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
@@ -184,141 +246,149 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     marks: list[tuple[float, int, int]] = []  # (time, frames, updates) at each mark
     meter = StatsMeter()
     train_returns: list[float] = []
-    previous_term = signal.signal(signal.SIGTERM, _raise_terminated)
-    # Explicit, since a process started in the background by a shell inherits SIGINT ignored.
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        while progress.frames < cfg.total_frames:
-            try:
-                for _ in workers.batches():
-                    new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
-                    fresh, written = workers.on_buffer(partial(written_since, replay_buffer, written))
-                    if fresh is not None:
-                        train_returns += episode_returns(fresh)
-                        lags.append(policy_lag(fresh, learner.version))
-                    progress.frames += new_frames
-                    for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                        if learning_start is None:
-                            learning_start = (time.monotonic(), learner.updates)
-                        batch = workers.on_buffer(sample)
-                        meter.add(learner.update(batch))
-                        if learner.updates % cfg.publish_every == 0:
-                            pushed = time.perf_counter()
-                            workers.push(learner.publish(policy))
-                            push_ms.append(1000 * (time.perf_counter() - pushed))
-                        workers.check()
-                    progress.updates = learner.updates
-                    # One to two batches per worker ahead. A worker has at most one batch claimed and
-                    # not yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a
-                    # message arrives mid-collection) and are handed back, so the gate never deadlocks.
-                    inserted = replay_buffer.frames_seen - inserted_before
-                    lost = max(0, gate.claimed - inserted - num_workers * fpb)
-                    gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
-                    if len(marks) < len(quarters) and progress.frames >= quarters[len(marks)]:
-                        marks.append((time.monotonic(), progress.frames, learner.updates))
-                    elapsed = time.monotonic() - start
-                    learning = time.monotonic() - learning_start[0] if learning_start else 0.0
-                    rates = {
-                        "env_frames_per_s": (progress.frames - start_frames) / elapsed,
-                        "updates_per_s": (learner.updates - start_updates) / elapsed,
-                        # Since the first update: without the workers' start-up and the random warm-up.
-                        "updates_per_s_learning": (learner.updates - learning_start[1]) / learning if learning else 0.0,
-                        "utd_ratio": limiter.measured(progress.frames, learner.updates),
-                    }
-                    if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
-                        progress.last_log_frames = progress.frames
-                        lag = {"policy_lag": lags[-1] if lags else 0.0, "sample_age": policy_lag(batch, learner.version)}
-                        _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
-                        logger.log_scalar("train/worker_restarts", restarts, step=progress.frames)
-                        if train_returns:
-                            logger.log_scalar(
-                                "train/episode_return", sum(train_returns) / len(train_returns), step=progress.frames
+    with StopSignals() as stop:
+        workers = None  # started at the loop's top, and again there after a failure
+        try:
+            while progress.frames < cfg.total_frames:
+                try:
+                    if workers is None:
+                        workers = start_workers()
+                    for _ in workers.batches():
+                        new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
+                        fresh, written = workers.on_buffer(partial(written_since, replay_buffer, written))
+                        if fresh is not None:
+                            train_returns += episode_returns(fresh)
+                            lags.append(policy_lag(fresh, learner.version))
+                        progress.frames += new_frames
+                        for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                            if learning_start is None:
+                                learning_start = (time.monotonic(), learner.updates)
+                            batch = workers.on_buffer(sample)
+                            meter.add(learner.update(batch))
+                            if learner.updates % cfg.publish_every == 0:
+                                pushed = time.perf_counter()
+                                workers.push(learner.publish(policy))
+                                push_ms.append(1000 * (time.perf_counter() - pushed))
+                            workers.check()
+                        progress.updates = learner.updates
+                        # One to two batches per worker ahead. A worker has at most one batch claimed and
+                        # not yet inserted; claims beyond that were dropped (TorchRL skips a rollout when a
+                        # message arrives mid-collection) and are handed back, so the gate never deadlocks.
+                        inserted = replay_buffer.frames_seen - inserted_before
+                        lost = max(0, gate.claimed - inserted - num_workers * fpb)
+                        gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap) + lost)
+                        if len(marks) < len(quarters) and progress.frames >= quarters[len(marks)]:
+                            marks.append((time.monotonic(), progress.frames, learner.updates))
+                        elapsed = time.monotonic() - start
+                        learning = time.monotonic() - learning_start[0] if learning_start else 0.0
+                        rates = {
+                            "env_frames_per_s": (progress.frames - start_frames) / elapsed,
+                            "updates_per_s": (learner.updates - start_updates) / elapsed,
+                            # Since the first update: without the workers' start-up and the random warm-up.
+                            "updates_per_s_learning": (learner.updates - learning_start[1]) / learning if learning else 0.0,
+                            "utd_ratio": limiter.measured(progress.frames, learner.updates),
+                        }
+                        if meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
+                            progress.last_log_frames = progress.frames
+                            lag = {"policy_lag": lags[-1] if lags else 0.0, "sample_age": policy_lag(batch, learner.version)}
+                            _log_train(logger, progress.frames, meter.pop_means(), rates, lag, len(replay_buffer))
+                            logger.log_scalar("train/worker_restarts", restarts, step=progress.frames)
+                            if train_returns:
+                                logger.log_scalar(
+                                    "train/episode_return", sum(train_returns) / len(train_returns), step=progress.frames
+                                )
+                                train_returns.clear()
+                        if progress.frames - progress.last_eval_frames >= cfg.eval_every:
+                            _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
+                        if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
+                            progress.wall_time_s = wall_before + time.monotonic() - start
+                            workers.on_buffer(
+                                partial(_checkpoint, checkpointer, learner, replay_buffer, progress, inserted_before)
                             )
-                            train_returns.clear()
-                    if progress.frames - progress.last_eval_frames >= cfg.eval_every:
-                        _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
-                    if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
-                        progress.wall_time_s = wall_before + time.monotonic() - start
-                        workers.on_buffer(
-                            partial(_checkpoint, checkpointer, learner, replay_buffer, progress, inserted_before)
+                        bar.update(progress.frames - bar.n)
+                        bar.set_postfix(
+                            fps=f"{rates['env_frames_per_s']:.0f}",
+                            ups=f"{rates['updates_per_s']:.0f}",
+                            eval=f"{progress.eval_return_mean:.1f}",
                         )
-                    bar.update(progress.frames - bar.n)
-                    bar.set_postfix(
-                        fps=f"{rates['env_frames_per_s']:.0f}",
-                        ups=f"{rates['updates_per_s']:.0f}",
-                        eval=f"{progress.eval_return_mean:.1f}",
-                    )
-                    if progress.frames >= cfg.total_frames:
+                        if progress.frames >= cfg.total_frames:
+                            break
+                except WorkerFailure as failure:
+                    failures.append({**failure.record(), "frames": progress.frames})
+                    trace = failure.fault["traceback"] if failure.fault else ""
+                    log.error("%s (run at %d frames)%s", failure, progress.frames, f"\n{trace}" if trace else "")
+                    if failure.fatal or restarts == cfg.collector.max_worker_restarts:
+                        why = "" if failure.fatal else f" (after {restarts} restarts, collector.max_worker_restarts)"
+                        exit_code, error = 1, f"{failure}{why}"
                         break
-            except WorkerFailure as failure:
-                failures.append({**failure.record(), "frames": progress.frames})
-                trace = failure.fault["traceback"] if failure.fault else ""
-                log.error("%s (run at %d frames)%s", failure, progress.frames, f"\n{trace}" if trace else "")
-                if failure.fatal or restarts == cfg.collector.max_worker_restarts:
-                    why = "" if failure.fatal else f" (after {restarts} restarts, collector.max_worker_restarts)"
-                    exit_code, error = 1, f"{failure}{why}"
-                    break
-                learner.publish(policy)
-                workers = _restart(workers, start_workers, replay_buffer, gate, inserted_before, frame_cap)
-                restarts += 1
-                log.warning("restarted the workers (%d of %d allowed) with policy version %d",
-                            restarts, cfg.collector.max_worker_restarts, learner.version)
-    except KeyboardInterrupt:
-        exit_code = 130
-    except Terminated:
-        exit_code = 143
-    finally:
-        signal.signal(signal.SIGTERM, previous_term)
-        signal.signal(signal.SIGINT, previous_int)
-        bar.close()
-        gate.close()
-        workers.shutdown()
-    # Batches in flight at the stop were inserted too: the buffer is the truth.
-    progress.frames = replay_buffer.frames_seen - inserted_before
-    progress.wall_time_s = wall_before + time.monotonic() - start
-    if exit_code == 0 and progress.last_eval_frames != progress.frames:
-        _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
-    try:
-        final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
-    except WriteLockLost:  # a worker stopped mid-write left the lock held; all workers are gone now
-        replay_buffer.share(True)
-        final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
-    eval_env.close()
-    (run_dir / "insert_gate").unlink()
-    summary = {
-        "algo": cfg.algo.name,
-        "env": cfg.env,
-        "loss": cfg.loss or type(learner.loss).__name__,
-        "frames": progress.frames,
-        "updates": learner.updates,
-        "learner_threads": threads,
-        "wall_time_s": progress.wall_time_s,
-        **rates,
-        **_steady_rates(marks),
-        "eval_return_mean": progress.eval_return_mean,
-        "eval_return_std": progress.eval_return_std,
-        "policy_version": learner.version,
-        "weight_push_ms_median": _quantile(push_ms, 0.5),
-        "weight_push_ms_p95": _quantile(push_ms, 0.95),
-        "policy_lag_mean": sum(lags) / len(lags) if lags else float("nan"),
-        "buffer_size": len(replay_buffer),
-        "frames_lost_on_resume": lost_on_resume,
-        "worker_restarts": restarts,
-        "worker_failures": failures,
-        "dropped_non_finite": replay_buffer.dropped.value,
-        "exit_code": exit_code,
-        "error": error,
-        "run_dir": str(run_dir),
-        "checkpoint": str(final),
-    }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    logger.experiment.flush()
-    logger.experiment.close()
+                    learner.publish(policy)
+                    _stop_for_restart(workers, num_workers, replay_buffer, gate, inserted_before, frame_cap)
+                    workers = None
+                    restarts += 1
+                    log.warning("restarting the workers (%d of %d allowed) with policy version %d",
+                                restarts, cfg.collector.max_worker_restarts, learner.version)
+        except (KeyboardInterrupt, Terminated):
+            exit_code = stop.code
+        finally:
+            stop.armed = False  # from here on a signal is noted: the shutdown and checkpoint finish
+            bar.close()
+            gate.close()
+            if workers is not None:
+                workers.shutdown()
+        # Batches in flight at the stop were inserted too: the buffer is the truth.
+        progress.frames = replay_buffer.frames_seen - inserted_before
+        progress.wall_time_s = wall_before + time.monotonic() - start
+        if exit_code == 0 and not stop.code and progress.last_eval_frames != progress.frames:
+            stop.armed = True  # the final evaluation may be cut short; the checkpoint after it is not
+            try:
+                _evaluate(cfg, info, learner, eval_actor, eval_env, logger, progress)
+            except (KeyboardInterrupt, Terminated):
+                pass
+            stop.armed = False
+        exit_code = exit_code or stop.code
+        try:
+            final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
+        except WriteLockLost:  # a worker stopped mid-write left the lock held; all workers are gone now
+            replay_buffer.share(True)
+            final = _checkpoint(checkpointer, learner, replay_buffer, progress, inserted_before)
+        eval_env.close()
+        (run_dir / "insert_gate").unlink()
+        summary = {
+            "algo": cfg.algo.name,
+            "env": cfg.env,
+            "loss": cfg.loss or type(learner.loss).__name__,
+            "frames": progress.frames,
+            "updates": learner.updates,
+            "learner_threads": threads,
+            "wall_time_s": progress.wall_time_s,
+            **rates,
+            **_steady_rates(marks),
+            "eval_return_mean": progress.eval_return_mean,
+            "eval_return_std": progress.eval_return_std,
+            "policy_version": learner.version,
+            "weight_push_ms_median": _quantile(push_ms, 0.5),
+            "weight_push_ms_p95": _quantile(push_ms, 0.95),
+            "policy_lag_mean": sum(lags) / len(lags) if lags else float("nan"),
+            "buffer_size": len(replay_buffer),
+            "frames_lost_on_resume": lost_on_resume,
+            "worker_restarts": restarts,
+            "worker_failures": failures,
+            "dropped_non_finite": replay_buffer.dropped.value,
+            "exit_code": exit_code,
+            "error": error,
+            "run_dir": str(run_dir),
+            "checkpoint": str(final),
+        }
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        logger.experiment.flush()
+        logger.experiment.close()
     return summary
 
 
-def _restart(workers, start_workers, replay_buffer, gate: InsertGate, inserted_before: int, total_frames: int):
-    """Stop what is left of the workers, then start fresh ones (``policy`` holds the current weights).
+def _stop_for_restart(workers, num_workers: int, replay_buffer, gate: InsertGate, inserted_before: int,
+                      total_frames: int) -> None:
+    """Stop what is left of the workers (None: they never started), for fresh ones to start with
+    the current weights.
 
     The buffer's data stay; its write lock is new (a killed worker may hold the old one), and
     the gate forgets the claims of the workers that are gone. Frames a dead worker inserted
@@ -326,13 +396,13 @@ def _restart(workers, start_workers, replay_buffer, gate: InsertGate, inserted_b
     worker through whatever the ratio: otherwise no batch could ever arrive.
     """
     gate.close()
-    workers.kill()
-    workers.shutdown(timeout=3.0)
+    if workers is not None:
+        workers.kill()
+        workers.shutdown(timeout=3.0)
     replay_buffer.share(True)
     frames = replay_buffer.frames_seen - inserted_before
     gate.rebase(frames)
-    gate.set_limit(min(frames + workers.num_workers * gate.frames_per_batch, total_frames))
-    return start_workers()
+    gate.set_limit(min(frames + num_workers * gate.frames_per_batch, total_frames))
 
 
 def _quantile(values: list[float], q: float) -> float:
@@ -346,10 +416,6 @@ def _frames_lost(gate_file: Path, checkpoint_frames: int) -> int:
     lost = max(0, InsertGate.read_claimed(gate_file) - checkpoint_frames)
     log.warning("the previous run was killed: about %d frames collected after its last checkpoint are lost", lost)
     return lost
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated()
 
 
 def _seed(seed: int) -> None:
@@ -396,11 +462,7 @@ def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Pr
         )
 
 
-def _restore(checkpointer: Checkpointer, learner, replay_buffer, policy) -> Progress:
-    path = checkpointer.latest()
-    if path is None:
-        raise FileNotFoundError(f"resume: no complete checkpoint under {checkpointer.root}")
-    state = load_state(path)
+def _restore(path: Path, state: dict, learner, replay_buffer, policy) -> Progress:
     learner.load_state_dict(state["learner"])
     if (path / "buffer").exists():  # absent when the run stopped before its first batch
         replay_buffer.loads(path / "buffer")

@@ -49,3 +49,21 @@ class FaultyPendulum(PendulumEnv):
 
 for fault, name in (("raise", "RaisingPendulum"), ("nan_reward", "NaNRewardPendulum"), ("nan_observation", "NaNObsPendulum")):
     gym.register(f"{name}-v0", entry_point=FaultyPendulum, max_episode_steps=200, kwargs={"fault": fault})
+
+
+class StartupFaultPendulum(PendulumEnv):
+    """Pendulum whose construction in a worker process SIGKILLs or SIGSTOPs that worker
+    (``FAULT_INIT``: kill or stop), before its first batch; the learner's own copies (its probe
+    and eval envs) build normally."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        import multiprocessing
+        import signal
+
+        fault = os.environ.get("FAULT_INIT")
+        if fault and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
+            os.kill(os.getpid(), signal.SIGKILL if fault == "kill" else signal.SIGSTOP)
+
+
+gym.register("StartupFaultPendulum-v0", entry_point=StartupFaultPendulum, max_episode_steps=200)

@@ -12,7 +12,7 @@ from pipeline.cli import main
 @pytest.mark.slow
 def test_quick_bench_writes_every_part(tmp_path):
     out = tmp_path / "bench"
-    argv = ["bench", "--quick", "--algos", "sac", "--env", "Pendulum-v1",
+    argv = ["bench", "--quick", "--algos", "sac", "--env", "Pendulum-v1", "--repeats", "2",
             "--json", f"{out}.json", "--md", f"{out}.md", "--plot", f"{out}.png"]
     assert main(argv) == 0
     report = json.loads((tmp_path / "bench.json").read_text())
@@ -27,8 +27,16 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert e2e["learner_threads"] >= 1 and e2e["learner_only_same_threads_updates_per_s"] > 0
     assert e2e["learner_only_before_updates_per_s"] > 0 and e2e["fraction_of_learner_only_around"] > 0
     assert e2e["updates_per_s_steady"] > 0 and e2e["fraction_of_learner_only_around_steady"] > 0
+    steady = sorted(r["updates_per_s_steady"] for r in e2e["rounds"])
+    assert len(steady) == 2 and e2e["updates_per_s_steady"] == steady[0], "two interleaved rounds, the lower middle reported"
     assert "simulator limit" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.png").stat().st_size > 10_000
+
+
+def test_repeats_must_be_positive(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "--repeats", "0"])
+    assert "--repeats" in capsys.readouterr().err
 
 
 def test_simulator_part_alone(tmp_path):

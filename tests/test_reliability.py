@@ -217,6 +217,18 @@ def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
     assert "SIGKILL" in summary["worker_failures"][0]["reason"]
 
 
+@pytest.mark.parametrize("fault, reason", [("kill", "failed to start"), ("stop", "did not start within 10 s")])
+def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkeypatch, fault, reason):
+    """TorchRL waits for every worker's start-up message: one SIGKILLed raised deep inside it,
+    and one SIGSTOPped hung the learner for ever (Ctrl-C included)."""
+    monkeypatch.setenv("FAULT_INIT", fault)
+    monkeypatch.setenv("FAULT_ONCE", str(tmp_path / "once"))
+    summary = run(tmp_path, "env=fault_envs:StartupFaultPendulum-v0", *SHORT, "collector.batch_timeout_s=10")
+    assert summary["exit_code"] == 0 and summary["frames"] == 1600, summary
+    assert summary["worker_restarts"] == 1 and reason in summary["worker_failures"][0]["reason"], summary
+    assert not children()
+
+
 def test_hung_worker_never_blocks_the_learner(tmp_path):
     """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s.
 
