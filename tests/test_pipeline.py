@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import subprocess
 import sys
@@ -112,6 +113,42 @@ def test_resume_restores_counters_and_buffer(tmp_path):
     assert second["buffer_size"] == second["frames"], "the resumed buffer must hold the old data"
     assert second["updates"] > first["updates"]
     assert second["policy_version"] > first["policy_version"]
+
+
+def test_resume_skips_a_damaged_checkpoint_and_a_failed_resume_changes_nothing(tmp_path, caplog, capsys):
+    first = run(tmp_path, "total_frames=800", "checkpoint_every=400", "eval_every=10000")
+    run_dir = Path(first["run_dir"])
+    older, latest = Checkpointer(run_dir / "checkpoints").complete()
+    state = latest / "state.pt"
+    state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])  # a disk error, a copy cut short
+    assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
+    assert main(["train", f"resume={run_dir}", "total_frames=1200"]) == 0
+    assert f"checkpoint {latest} does not load" in caplog.text
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 1200
+    # No checkpoint left that loads: one line, and the run folder as it was.
+    for path in Checkpointer(run_dir / "checkpoints").complete():
+        (path / "state.pt").write_bytes(b"")
+    config, buffer = (run_dir / "config.yaml").read_text(), sorted((run_dir / "buffer").rglob("*"))
+    capsys.readouterr()
+    assert main(["train", f"resume={run_dir}", "total_frames=5000"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "resume: no complete checkpoint that loads" in err, err
+    assert (run_dir / "config.yaml").read_text() == config and sorted((run_dir / "buffer").rglob("*")) == buffer
+
+
+def test_run_dir_that_cannot_be_written_or_is_in_use_is_one_line(tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    assert main(["train", f"run_dir={tmp_path / 'a_file' / 'run'}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "run_dir: cannot write to" in err, err
+    run_dir = tmp_path / "busy"
+    run_dir.mkdir()
+    with open(run_dir / ".lock", "a") as held:  # as a training in progress holds it
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert main(["train", f"run_dir={run_dir}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is in use by another training" in err, err
+    assert not (run_dir / "config.yaml").exists()
 
 
 def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):

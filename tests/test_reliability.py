@@ -326,6 +326,39 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+@pytest.mark.parametrize(
+    "signals, when, code",
+    [((signal.SIGTERM,), "start-up", 143),  # the workers are still being spawned
+     ((signal.SIGINT, signal.SIGINT), "running", 130),  # Ctrl-C twice: the second one waits its turn
+     ((signal.SIGHUP,), "running", 129)],  # the terminal closed
+)
+def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, signals, when, code):
+    run_dir, shm = tmp_path / "run", shm_entries()
+    proc = launch(run_dir, "total_frames=100000", *LIGHT)
+    try:
+        if when == "start-up":
+            deadline = time.monotonic() + 60
+            while not workers_of(proc) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+        else:
+            wait_for_claims(run_dir, 800, proc)
+        descendants = workers_of(proc)
+        for sig in signals:
+            proc.send_signal(sig)
+            time.sleep(0.3)
+        assert proc.wait(timeout=60) == code, stderr_of(proc)[-2000:]
+        gone, alive = psutil.wait_procs(descendants, timeout=5)
+        assert not alive, alive
+        assert summary_of(run_dir)["exit_code"] == code
+        assert Checkpointer(run_dir / "checkpoints").latest() is not None
+        assert "Traceback" not in stderr_of(proc), stderr_of(proc)[-2000:]
+        assert shm_entries() <= shm, shm_entries() - shm
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_path):
