@@ -172,7 +172,10 @@ def inspect_env(env_id: str) -> EnvInfo:
         raise EnvError(f"env: cannot import {module!r} for {env_id!r} ({err})") from None
     except gym.error.Error as err:
         raise EnvError(f"env: unknown gymnasium id {env_id!r} ({str(err).splitlines()[0]})") from None
-    probe = gym.make(env_id)
+    try:
+        probe = gym.make(env_id)
+    except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
+        raise EnvError(f"env: cannot make {env_id!r} ({type(err).__name__}: {str(err).splitlines()[0]})") from None
     try:
         obs_space, act_space = probe.observation_space, probe.action_space
     finally:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -19,7 +20,7 @@ from losses import (
     make_tanh_normal_actor,
     make_value,
 )
-from pipeline.config import TrainConfig, load_loss_class
+from pipeline.config import ConfigError, TrainConfig, load_loss_class
 from pipeline.learner import Learner, build_loss
 
 
@@ -34,7 +35,11 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     else:
         actor = make_deterministic_actor(info.obs_dim, info.action_spec, **net)
     qvalue = make_qvalue(info.obs_dim, act_dim, **net)
-    value = make_value(info.obs_dim, **net) if a.name == "sac_v1" else None
+    if cfg.loss:
+        cls = load_loss_class(cfg.loss)
+    else:
+        cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
+    value = make_value(info.obs_dim, **net) if a.name == "sac_v1" or _needs_value(cls) else None
     kwargs = {"gamma": a.gamma, "action_spec": info.action_spec}
     if stochastic:
         kwargs.update(
@@ -51,11 +56,22 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
             noise_clip=a.noise_clip,
         )
     if cfg.loss:
-        cls = load_loss_class(cfg.loss)
         kwargs.update(cfg.loss_kwargs)
-    else:
-        cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
-    return build_loss(cls, actor, qvalue, value, **kwargs)
+    try:
+        return build_loss(cls, actor, qvalue, value, **kwargs)
+    except Exception as err:  # the class's own check of its arguments, or a network it cannot use
+        field = "loss" if cfg.loss else "algo"
+        raise ConfigError(
+            f"{field}: {cls.__name__} cannot be built from this actor, critic and settings "
+            f"({type(err).__name__}: {(str(err).splitlines() or [''])[0]})"
+        ) from None
+
+
+def _needs_value(cls: type) -> bool:
+    """A loss that must have a state-value network V(s) (TorchRL's IQLLoss): one is built."""
+    params = inspect.signature(cls.__init__).parameters
+    value = params.get("value_network")
+    return "actor_network" in params and value is not None and value.default is inspect.Parameter.empty
 
 
 def resolve_device(name: str) -> torch.device:

@@ -231,6 +231,8 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(f"collector.nice: must be in [0, 19], got {c.collector.nice}")
     if c.collector.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts: must be >= 0, got {c.collector.max_worker_restarts}")
+    if not 0 <= c.seed < 2**31:  # numpy takes < 2**32; the workers' and evaluation's seeds add offsets
+        raise ConfigError(f"seed: must be in [0, 2**31), got {c.seed}")
     if c.init_random_frames < 0:
         raise ConfigError(f"init_random_frames: must be >= 0, got {c.init_random_frames}")
     if a.batch_size > c.replay.capacity:

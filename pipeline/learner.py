@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule, SoftUpdate, ValueEstimators
 
 from collectors.exploration import VERSION_KEY, PolicyVersion
+from pipeline.config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,11 @@ class ForeachSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(*self._pairs, 1 - self.eps)
 
 
+def has_targets(loss: LossModule) -> bool:
+    """Whether the loss keeps target parameters, the ``target_*_params`` TorchRL's updaters move."""
+    return any(name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children())
+
+
 class Learner:
     """Adam over every loss parameter and a SoftUpdate of the targets.
 
@@ -83,7 +89,8 @@ class Learner:
     ):
         self.loss = loss.to(device)
         self.device = device
-        self.target_updater = ForeachSoftUpdate(loss, tau=tau)
+        # A loss without target networks (TorchRL's CrossQLoss) has nothing to update.
+        self.target_updater = ForeachSoftUpdate(loss, tau=tau) if has_targets(loss) else None
         params = [p for p in loss.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
         self.forward = loss
@@ -115,7 +122,7 @@ class Learner:
         sum(terms.values()).backward()
         self.optimizer.step()
         self._actor_term_seen |= "loss_actor" in terms
-        if "loss_actor" in terms or not self._actor_term_seen:
+        if self.target_updater is not None and ("loss_actor" in terms or not self._actor_term_seen):
             self.target_updater.step()
         self.updates += 1
         return out.detach().select(*[k for k, v in out.items() if v.numel() == 1])
@@ -123,7 +130,13 @@ class Learner:
     def _check_isolation(self, batch: TensorDictBase) -> None:
         """Warn when two loss terms send gradients into the same parameter (summing would mix them)."""
         self._checked_isolation = True
-        out = self.loss(batch.clone())
+        try:
+            out = self.loss(batch.clone())
+        except Exception as err:  # a plug-in loss that reads keys or shapes this pipeline lacks
+            raise ConfigError(
+                f"loss: {type(self.loss).__name__} failed on the first batch "
+                f"({type(err).__name__}: {(str(err).splitlines() or [''])[0]})"
+            ) from None
         params = [p for p in self.loss.parameters() if p.requires_grad]
         owner: dict[int, str] = {}
         for term, value in out.items():

@@ -14,7 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from pipeline.checkpoint import Checkpointer, load_state
 from pipeline.cli import main
-from helpers import SUMMARY_KEYS, children, run
+from helpers import FAST, SUMMARY_KEYS, children, run
 
 @pytest.mark.parametrize(
     "override, field",
@@ -32,12 +32,16 @@ from helpers import SUMMARY_KEYS, children, run
         ("loss=torch.nn:Linear", "loss"),
         ("threads=-1", "threads"),
         ("collector.nice=20", "collector.nice"),
+        ("seed=-1", "seed"),
+        ("env=HalfCheetah-v3", "env"),  # moved out of gymnasium: an ImportError when made
+        ("loss=torchrl.objectives:DQNLoss", "loss"),  # a loss for another kind of networks
+        ("algo=td3 algo.policy_noise=-0.2", "algo"),  # the loss's own check of its settings
         ("device=cuda:x", "device"),
         ("device=cuda:99", "device"),  # with CUDA or without
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
-    assert main(["train", override]) == 2
+    assert main(["train", *override.split()]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert field in err
@@ -158,6 +162,22 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert summary["loss"] == "torchrl.objectives:SACLoss"
     assert summary["updates"] >= 500
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
+
+
+@pytest.mark.parametrize("loss", ["CrossQLoss", "IQLLoss"])
+def test_torchrl_losses_without_targets_or_with_a_value_network_train(tmp_path, loss):
+    """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built."""
+    summary = run(tmp_path, f"loss=torchrl.objectives:{loss}", "total_frames=1000", "eval_every=10000")
+    assert summary["exit_code"] == 0 and summary["updates"] >= 500, summary
+    assert main(["eval", summary["run_dir"], "--episodes", "1"]) == 0
+
+
+def test_a_plugin_loss_failing_on_the_first_batch_is_one_line(tmp_path, capsys):
+    """TQC needs a critic with quantile outputs; its error names it, the workers are gone."""
+    assert main(["train", *FAST, "loss=torchrl.objectives:TQCLoss", "total_frames=1000", f"run_dir={tmp_path / 'run'}"]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("offpolicy: error: loss: TQCLoss failed on the first batch"), last
+    assert not children()
 
 
 def test_readme_custom_loss_example_trains(tmp_path, monkeypatch):
