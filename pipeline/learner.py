@@ -188,6 +188,14 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        # A buffer TorchRL's losses register at their first forward (REDQ's target entropy, a
+        # None attribute until then) is registered first, so that the strict load finds it.
+        own = self.loss.state_dict(keep_vars=True)
+        for name, value in state["loss"].items():
+            if "." not in name and name not in own and getattr(self.loss, name, None) is None:
+                if hasattr(self.loss, name):
+                    delattr(self.loss, name)
+                self.loss.register_buffer(name, value.to(self.device))
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = state["updates"]

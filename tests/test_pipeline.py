@@ -164,9 +164,10 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
 
 
-@pytest.mark.parametrize("loss", ["CrossQLoss", "IQLLoss"])
-def test_torchrl_losses_without_targets_or_with_a_value_network_train(tmp_path, loss):
-    """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built."""
+@pytest.mark.parametrize("loss", ["CrossQLoss", "IQLLoss", "REDQLoss"])
+def test_more_torchrl_losses_train_and_evaluate_from_their_checkpoint(tmp_path, loss):
+    """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built;
+    REDQ registers a buffer at its first forward, which its checkpoint holds."""
     summary = run(tmp_path, f"loss=torchrl.objectives:{loss}", "total_frames=1000", "eval_every=10000")
     assert summary["exit_code"] == 0 and summary["updates"] >= 500, summary
     assert main(["eval", summary["run_dir"], "--episodes", "1"]) == 0
