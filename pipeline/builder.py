@@ -56,6 +56,11 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
             noise_clip=a.noise_clip,
         )
     if cfg.loss:
+        params = inspect.signature(cls.__init__).parameters
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+            unknown = [k for k in cfg.loss_kwargs if k not in params]
+            if unknown:
+                raise ConfigError(f"loss_kwargs.{unknown[0]}: {cls.__name__} takes no such argument")
         kwargs.update(cfg.loss_kwargs)
     try:
         return build_loss(cls, actor, qvalue, value, **kwargs)

@@ -78,7 +78,7 @@ def _train(overrides: list[str]) -> int:
 def _eval(args: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="offpolicy eval")
     parser.add_argument("run_dir")
-    parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--episodes", type=_positive_int, default=None, help="episodes to average (default: eval_episodes)")
     ns = parser.parse_args(args)
     from pipeline.evaluate_run import evaluate_run
 
@@ -88,6 +88,13 @@ def _eval(args: list[str]) -> int:
         return _fail(str(err))
     print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f}")
     return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 if __name__ == "__main__":

@@ -215,8 +215,18 @@ def validate(c: TrainConfig) -> None:
         "ray.cpus_per_worker": c.ray.cpus_per_worker,
     }
     for name, value in positive.items():
-        if not value > 0:
-            raise ConfigError(f"{name}: must be > 0, got {value}")
+        if not 0 < value < float("inf"):
+            raise ConfigError(f"{name}: must be > 0 and finite, got {value}")
+    if not 0 <= a.exploration_noise < float("inf"):
+        raise ConfigError(f"algo.exploration_noise: must be >= 0 and finite, got {a.exploration_noise}")
+    learning_starts = max(c.init_random_frames, a.batch_size)
+    if learning_starts >= c.total_frames:
+        raise ConfigError(
+            f"total_frames: {c.total_frames} is not past learning's start at {learning_starts} frames "
+            f"(init_random_frames={c.init_random_frames}, algo.batch_size={a.batch_size}): no update would run"
+        )
+    if c.loss_kwargs and not c.loss:
+        raise ConfigError("loss_kwargs: set without loss=, whose constructor they are for")
     if c.threads < 0:
         raise ConfigError(f"threads: must be >= 0, got {c.threads}")
     if not 0 <= a.gamma <= 1:

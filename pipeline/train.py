@@ -146,6 +146,11 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         except FileNotFoundError as err:
             raise ConfigError(f"resume: {err}") from None
     with _claim(run_dir):
+        if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
+            raise ConfigError(
+                f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
+                "or give a new run_dir"
+            )
         return _session(cfg, info, run_dir, resumed)
 
 
@@ -182,6 +187,9 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
     lost_on_resume = 0
     if resumed is not None:
         progress = _restore(*resumed, learner, replay_buffer, policy)
+        if progress.frames >= cfg.total_frames:
+            log.warning("the run is at %d frames, total_frames=%d: nothing left to collect (raise total_frames "
+                        "to train on)", progress.frames, cfg.total_frames)
         lost_on_resume = _frames_lost(run_dir / "insert_gate", progress.frames)
     limiter = SamplesPerInsert(cfg.utd_ratio, max(cfg.init_random_frames, cfg.algo.batch_size))
     eval_actor = copy.deepcopy(policy.module[0])
@@ -455,11 +463,11 @@ def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Pr
     """Written under the buffer's write lock: no worker writes while the buffer is copied, so the
     frame counter and the stored frames agree."""
     with replay_buffer.write_lock:
-        progress.frames = replay_buffer.frames_seen - inserted_before
-        progress.last_checkpoint_frames = progress.frames
-        return checkpointer.save(
-            progress.frames, {"learner": learner.state_dict(), "progress": asdict(progress)}, replay_buffer
-        )
+        frames = replay_buffer.frames_seen - inserted_before
+        progress.last_checkpoint_frames = frames
+        # The loop's own count stays: frames inserted since its last batch still owe their updates.
+        saved = {**asdict(progress), "frames": frames}
+        return checkpointer.save(frames, {"learner": learner.state_dict(), "progress": saved}, replay_buffer)
 
 
 def _restore(path: Path, state: dict, learner, replay_buffer, policy) -> Progress:

@@ -72,7 +72,7 @@ def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch):
 
     calls = []
     monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": 130})
-    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "1000",
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "2000",
             "--out", str(tmp_path / "learning")]
     assert main(argv) == 130
     assert calls == [0], "Ctrl-C in one run must not start the next"
@@ -83,7 +83,7 @@ def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not
 
     seen = []
     monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append((cfg.algo.name, cfg.algo.lr)) or {"exit_code": 0})
-    argv = ["learning", "--envs", "InvertedPendulum-v5", "--algos", "sac,td3", "--seeds", "0", "--frames", "1000",
+    argv = ["learning", "--envs", "InvertedPendulum-v5", "--algos", "sac,td3", "--seeds", "0", "--frames", "2000",
             "--out", str(tmp_path)]
     assert main(argv) == 0
     assert seen == [("sac", 3e-4), ("td3", 1e-3)], "configs/learning.yaml gives TD3 on InvertedPendulum lr 1e-3"
@@ -93,8 +93,8 @@ def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not
     from pipeline.config import compose
     from omegaconf import OmegaConf
 
-    other_args = ["algo=td3", "env=InvertedPendulum-v5", "total_frames=1000", "eval_every=100",
-                  "eval_episodes=10", "checkpoint_every=200", f"run_dir={run_dir}", "logger.progress=false"]
+    other_args = ["algo=td3", "env=InvertedPendulum-v5", "total_frames=2000", "eval_every=200",
+                  "eval_episodes=10", "checkpoint_every=400", f"run_dir={run_dir}", "logger.progress=false"]
     other = compose(other_args)
     OmegaConf.save(OmegaConf.structured(other), run_dir / "config.yaml")
     with pytest.raises(SystemExit, match=r"td3-seed0 was trained with other settings \(algo.lr\)"):

@@ -33,6 +33,11 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("threads=-1", "threads"),
         ("collector.nice=20", "collector.nice"),
         ("seed=-1", "seed"),
+        ("init_random_frames=20000", "total_frames"),  # no update would ever run
+        ("algo.lr=inf", "algo.lr"),
+        ("algo.exploration_noise=-0.1", "algo.exploration_noise"),
+        ("+loss_kwargs.loss_function=l2", "loss_kwargs"),  # without loss=
+        ("loss=torchrl.objectives:SACLoss +loss_kwargs.loss_functoin=l2", "loss_kwargs.loss_functoin"),
         ("env=HalfCheetah-v3", "env"),  # moved out of gymnasium: an ImportError when made
         ("loss=torchrl.objectives:DQNLoss", "loss"),  # a loss for another kind of networks
         ("algo=td3 algo.policy_noise=-0.2", "algo"),  # the loss's own check of its settings
@@ -74,7 +79,8 @@ def scalars(run_dir: Path) -> set[str]:
 
 @pytest.mark.parametrize(
     "algo, sync, total, extra",
-    [("sac", False, 1200, []), ("td3", True, 1200, []),
+    # Checkpoints every batch: each one reads the buffer's count, and the updates it owes still run.
+    [("sac", False, 1200, ["checkpoint_every=200"]), ("td3", True, 1200, []),
      # Workers claim whole batches: 1100 (not a multiple of 200) once admitted none past 1000 and hung.
      ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2", "threads=2"])],
 )
@@ -85,7 +91,7 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert SUMMARY_KEYS <= set(json.loads((run_dir / "summary.json").read_text()))
     assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
     assert total <= summary["frames"] <= 1200, "the gate stops the workers at total_frames, in whole batches"
-    assert summary["updates"] >= 700, "learning must start after init_random_frames"
+    assert summary["updates"] == summary["frames"] - 400, "UTD 1 from init_random_frames on, to the last frame"
     assert abs(summary["utd_ratio"] - 1.0) < 0.35, summary["utd_ratio"]
     assert summary["updates_per_s_learning"] > summary["updates_per_s"], "the same updates in less time: no start-up"
     assert summary["updates_per_s_steady"] > 0 and summary["env_frames_per_s_steady"] > 0, "both quarter marks passed"
@@ -196,6 +202,14 @@ def test_eval_command_prints_mean_and_std(tmp_path, capsys):
     summary = run(tmp_path, "total_frames=600", "eval_every=10000")
     assert main(["eval", summary["run_dir"], "--episodes", "2"]) == 0
     assert "±" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["eval", summary["run_dir"], "--episodes", "0"])
+    assert "--episodes: must be >= 1" in capsys.readouterr().err
+    # A new training into the folder would mix two runs' checkpoints: refused, nothing touched.
+    config = (Path(summary["run_dir"]) / "config.yaml").read_text()
+    assert main(["train", f"run_dir={summary['run_dir']}", "seed=7"]) == 2
+    assert "holds a run already" in capsys.readouterr().err
+    assert (Path(summary["run_dir"]) / "config.yaml").read_text() == config
     # A run trained on a GPU evaluates on the CPU, on a machine with no GPU too.
     saved = Path(summary["run_dir"]) / "config.yaml"
     saved.write_text(saved.read_text().replace("device: auto", "device: cuda"))
