@@ -322,6 +322,11 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         if progress.frames >= cfg.total_frames:
                             break
                 except WorkerFailure as failure:
+                    if replay_buffer.frames_seen - inserted_before >= cfg.total_frames:
+                        # Every frame is in, some not yet yielded: sync workers wait for a round
+                        # that the gate, at its cap, can no longer give them. The run is done.
+                        log.warning("%s, with all %d frames in the buffer: the run ends here", failure, cfg.total_frames)
+                        break
                     failures.append({**failure.record(), "frames": progress.frames})
                     trace = failure.fault["traceback"] if failure.fault else ""
                     log.error("%s (run at %d frames)%s", failure, progress.frames, f"\n{trace}" if trace else "")
@@ -345,6 +350,10 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                 workers.shutdown()
         # Batches in flight at the stop were inserted too: the buffer is the truth.
         progress.frames = replay_buffer.frames_seen - inserted_before
+        if exit_code == 0 and not stop.code:  # frames the loop never saw yielded still owe updates
+            for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                meter.add(learner.update(sample()))
+            progress.updates = learner.updates
         progress.wall_time_s = wall_before + time.monotonic() - start
         if exit_code == 0 and not stop.code and progress.last_eval_frames != progress.frames:
             stop.armed = True  # the final evaluation may be cut short; the checkpoint after it is not

@@ -187,10 +187,11 @@ def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
     assert time.monotonic() - start < 2
 
 
-def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5) -> dict:
+def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5,
+                               extra: tuple[str, ...] = ()) -> dict:
     """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
     run_dir, shm = tmp_path / "run", shm_entries()
-    proc = launch(run_dir, f"total_frames={total}", "eval_every=100000", *LIGHT)
+    proc = launch(run_dir, f"total_frames={total}", "eval_every=100000", *LIGHT, *extra)
     try:
         wait_for_claims(run_dir, kill_at, proc)
         victim = random.choice(workers_of(proc))
@@ -227,6 +228,13 @@ def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkey
     assert summary["exit_code"] == 0 and summary["frames"] == 1600, summary
     assert summary["worker_restarts"] == 1 and reason in summary["worker_failures"][0]["reason"], summary
     assert not children()
+
+
+def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tmp_path):
+    """Sync workers deliver in rounds: after a restart, the last round could wait on a worker the
+    gate no longer admits, all frames already in the buffer. The run ended with exit 1 then."""
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1600, total=4000, extra=("collector.sync=true", "collector.batch_timeout_s=10"))
+    assert summary["exit_code"] == 0 and summary["updates"] == (4000 - 400) // 4, summary  # UTD 0.25 past 400
 
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
