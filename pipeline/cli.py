@@ -21,13 +21,19 @@ def _train_help() -> str:
     return "usage: offpolicy train [key=value ...]\n\nGroups: algo=sac|td3|ddpg|sac_v1\n\nFields:\n" + "\n".join(rows)
 
 
-def _fail(message: str) -> int:
+def _fail(message: str, code: int = 2) -> int:
     print(f"offpolicy: error: {message}", file=sys.stderr)
-    return 2
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    try:
+        return _main(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:  # in imports or set-up, before a run's own handlers: nothing started yet
+        return _fail("interrupted", 130)
+
+
+def _main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)

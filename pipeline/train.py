@@ -84,6 +84,12 @@ class StopSignals:
         self.armed, self.code = False, self.code or self.CODES[signum]
         raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(name)
 
+    def check(self) -> None:
+        """Raise for a signal whose exception the code it landed in swallowed (a ``KeyboardInterrupt``
+        in TorchRL's collector start-up did not stop the run)."""
+        if self.code:
+            raise Terminated(f"exit code {self.code}")
+
 
 class StatsMeter:
     """Means of each update's scalars since the last log; sums stay on the device until read."""
@@ -262,6 +268,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                     if workers is None:
                         workers = start_workers()
                     for _ in workers.batches():
+                        stop.check()
                         new_frames = replay_buffer.frames_seen - inserted_before - progress.frames
                         fresh, written = workers.on_buffer(partial(written_since, replay_buffer, written))
                         if fresh is not None:

@@ -126,15 +126,15 @@ def test_resume_restores_counters_and_buffer(tmp_path):
 
 
 def test_resume_skips_a_damaged_checkpoint_and_a_failed_resume_changes_nothing(tmp_path, caplog, capsys):
-    first = run(tmp_path, "total_frames=800", "checkpoint_every=400", "eval_every=10000")
+    first = run(tmp_path, "total_frames=1200", "checkpoint_every=200", "eval_every=10000")
     run_dir = Path(first["run_dir"])
-    older, latest = Checkpointer(run_dir / "checkpoints").complete()
+    older, latest = Checkpointer(run_dir / "checkpoints").complete()  # the last two kept
     state = latest / "state.pt"
     state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])  # a disk error, a copy cut short
     assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
-    assert main(["train", f"resume={run_dir}", "total_frames=1200"]) == 0
+    assert main(["train", f"resume={run_dir}", "total_frames=1600"]) == 0
     assert f"checkpoint {latest} does not load" in caplog.text
-    assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 1200
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 1600
     # No checkpoint left that loads: one line, and the run folder as it was.
     for path in Checkpointer(run_dir / "checkpoints").complete():
         (path / "state.pt").write_bytes(b"")

@@ -344,9 +344,9 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
     run_dir, shm = tmp_path / "run", shm_entries()
     proc = launch(run_dir, "total_frames=100000", *LIGHT)
     try:
-        if when == "start-up":
+        if when == "start-up":  # the collector's spawned workers exist, none has reported ready
             deadline = time.monotonic() + 60
-            while not workers_of(proc) and time.monotonic() < deadline:
+            while not any("spawn_main" in " ".join(p.cmdline()) for p in workers_of(proc)) and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
         else:
