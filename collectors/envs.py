@@ -16,7 +16,7 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from torchrl.data import Bounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
-from collectors.guard import EnvGuard, VectorEnvGuard, die_with_parent
+from collectors.guard import EnvGuard, VectorEnvGuard, described, die_with_parent
 
 
 class EnvError(ValueError):
@@ -175,7 +175,7 @@ def inspect_env(env_id: str) -> EnvInfo:
     try:
         probe = gym.make(env_id)
     except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
-        raise EnvError(f"env: cannot make {env_id!r} ({type(err).__name__}: {str(err).splitlines()[0]})") from None
+        raise EnvError(f"env: cannot make {env_id!r} ({described(err)})") from None
     try:
         obs_space, act_space = probe.observation_space, probe.action_space
     finally:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from collectors.guard import FATAL, read_faults
+from collectors.guard import FATAL, described, read_faults
 
 
 class WorkerFailure(RuntimeError):
@@ -124,8 +124,7 @@ def started(make, timeout: float):
             raise WorkerFailure(-1, f"the workers did not start within {timeout:g} s") from None
         if not isinstance(err, Exception):  # Ctrl-C, SIGTERM
             raise
-        first_line = (str(err).splitlines() or [""])[0]
-        raise WorkerFailure(-1, f"the workers failed to start ({type(err).__name__}: {first_line})") from err
+        raise WorkerFailure(-1, f"the workers failed to start ({described(err)})") from err
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)

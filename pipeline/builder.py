@@ -11,6 +11,7 @@ from torchrl.objectives import LossModule
 
 from collectors.envs import EnvInfo
 from collectors.exploration import exploration_policy
+from collectors.guard import described
 from losses import (
     DDPGLoss,
     SACLoss,
@@ -67,8 +68,7 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     except Exception as err:  # the class's own check of its arguments, or a network it cannot use
         field = "loss" if cfg.loss else "algo"
         raise ConfigError(
-            f"{field}: {cls.__name__} cannot be built from this actor, critic and settings "
-            f"({type(err).__name__}: {(str(err).splitlines() or [''])[0]})"
+            f"{field}: {cls.__name__} cannot be built from this actor, critic and settings ({described(err)})"
         ) from None
 
 

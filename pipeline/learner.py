@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule, SoftUpdate, ValueEstimators
 
 from collectors.exploration import VERSION_KEY, PolicyVersion
+from collectors.guard import described
 from pipeline.config import ConfigError
 
 log = logging.getLogger(__name__)
@@ -134,8 +135,7 @@ class Learner:
             out = self.loss(batch.clone())
         except Exception as err:  # a plug-in loss that reads keys or shapes this pipeline lacks
             raise ConfigError(
-                f"loss: {type(self.loss).__name__} failed on the first batch "
-                f"({type(err).__name__}: {(str(err).splitlines() or [''])[0]})"
+                f"loss: {type(self.loss).__name__} failed on the first batch ({described(err)})"
             ) from None
         params = [p for p in self.loss.parameters() if p.requires_grad]
         owner: dict[int, str] = {}
