@@ -256,13 +256,14 @@ def settle(seconds: float = 2.0) -> None:
 
 def bench_end_to_end(
     env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int = 1,
-    compile: bool = False,
+    compile: bool = False, workers: int | None = None,
 ) -> dict:
     """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate, and
     against the learner alone right before and right after it on the run's threads: this
     machine's speed drifts within a minute, and their mean brackets the run. With one env per
     worker (the default), TorchRL's per-step cost, about 0.9 ms of worker CPU a frame here, is
     taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs.
+    ``workers``: the collector's, the config's default (2) when None.
     ``compile``: the compiled learner, against the compiled learner alone (its compilation, a
     few seconds from Inductor's cache, counts in the run). The steady rates, over the middle half
     of the frames, leave out the start-up, the compilation and the last batches, which the learner
@@ -276,7 +277,7 @@ def bench_end_to_end(
     default_fpb = CollectorConfig().frames_per_batch
     fpb = -(-default_fpb // envs_per_worker) * envs_per_worker  # the default, rounded up to whole steps
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = compose([
+        cfg = compose([*([f"collector.workers={workers}"] if workers else []),
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
             f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
@@ -301,10 +302,14 @@ def bench_end_to_end(
     return result
 
 
-#: The end-to-end runs' batched collector shape: a vector env of this many envs per worker. At 32
-#: the compiled learner ran 14% faster over the whole run than at 4, and 17% over the middle half
-#: (5 interleaved pairs, 8,000 frames): each frame costs the workers less of the learner's cores.
-BATCHED_ENVS = 32
+#: The end-to-end runs' batched collector shape, (workers, envs per worker): one worker stepping a
+#: vector env of 64. At 2 x 32 the compiled learner ran 14% faster over the whole run than at
+#: 2 x 4, and 17% over the middle half (5 interleaved pairs, 8,000 frames): each frame costs the
+#: workers less of the learner's cores. One worker of 64 costs them less again (one process, one
+#: burst a step): compiled, 2 interleaved rounds, the middle half ran at 97% and 151% (a slow
+#: reading of the learner alone) of the learner alone against 92% and 89% at 2 x 32, with a
+#: policy lag of 2.4 versions against 4.0; eager, 92% and 90% against 92% and 92%.
+BATCHED_SHAPE = (1, 64)
 #: Frames of a full run's end-to-end runs: the steady half of 4,000 lasted 11 s at 175 updates/s.
 E2E_FRAMES = 8000
 
@@ -416,10 +421,12 @@ def bench_sb3(env_id: str, steps: int) -> float | None:
     """Stable-Baselines3 SAC env steps/s at one update per step (same sizes), when installed."""
     try:
         from stable_baselines3 import SAC
+        from stable_baselines3.common.logger import Logger
     except ImportError:
         return None
     model = SAC("MlpPolicy", env_id, learning_starts=256, batch_size=256, train_freq=1, gradient_steps=1,
                 policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=0, verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves a folder in /tmp per learn()
     model.learn(512)  # warm-up: past learning_starts, updates running
     start = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
@@ -526,8 +533,9 @@ def main(argv: list[str]) -> int:
 
         setups = {"end_to_end": {}}
         if not args.quick:
-            setups["end_to_end_batched"] = {"envs_per_worker": BATCHED_ENVS}
-            setups["end_to_end_compiled"] = {"envs_per_worker": BATCHED_ENVS, "compile": True}
+            workers, envs = BATCHED_SHAPE
+            setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs}
+            setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
         # Stable-Baselines3 right before the runs and after each round of them (full runs only,
         # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
         sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
