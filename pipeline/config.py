@@ -21,6 +21,16 @@ from collectors.guard import NON_FINITE_MODES
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ALGOS = ("sac", "td3", "ddpg", "sac_v1")
+_SHARED = {"name", "lr", "gamma", "tau", "batch_size", "width", "depth"}
+_SAC = _SHARED | {"num_qvalue_nets", "alpha_init", "fixed_alpha", "target_entropy"}
+#: The ``algo.*`` fields each family reads. The others belong to another family: DDPG is TD3 with
+#: one critic, no smoothing and an actor step every update, fixed; SAC explores by sampling.
+READS = {
+    "sac": _SAC,
+    "sac_v1": _SAC,
+    "td3": _SHARED | {"num_qvalue_nets", "policy_delay", "policy_noise", "noise_clip", "exploration_noise", "ou_noise"},
+    "ddpg": _SHARED | {"exploration_noise", "ou_noise"},
+}
 BACKENDS = ("process", "ray")
 
 
@@ -150,6 +160,9 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     from hydra.errors import HydraException
 
     schema = OmegaConf.structured(TrainConfig)
+    chosen = [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0] == "algo"]
+    if base is None and (chosen or [AlgoConfig.name])[-1] in ALGOS:  # before Hydra, whose message names no algo
+        _check_read((chosen or [AlgoConfig.name])[-1], overrides)
     try:
         if base is None:
             with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
@@ -165,7 +178,18 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
         key = getattr(err, "full_key", None) or ""
         raise ConfigError(f"{key}: {str(err).splitlines()[0]}" if key else str(err).splitlines()[0]) from None
     validate(config)
+    _check_read(config.algo.name, overrides)
     return config
+
+
+def _check_read(algo: str, overrides: list[str]) -> None:
+    """An override of an ``algo.*`` field this algo does not read would be dropped silently."""
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        name = key.removeprefix("algo.")
+        if name != key and name not in READS[algo] and name in AlgoConfig.__dataclass_fields__:
+            readers = ", ".join(a for a in ALGOS if name in READS[a])
+            raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={readers})")
 
 
 def _plain(overrides: list[str]) -> list[str]:
