@@ -79,12 +79,13 @@ class ProcessWorkers:
     ``batches()`` yields once per batch a worker has inserted into the shared buffer itself.
     """
 
-    def __init__(self, collector, fault_dir: Path, batch_timeout: float):
+    def __init__(self, collector, fault_dir: Path, batch_timeout: float, finished=lambda: False):
         self.collector, self.fault_dir, self.batch_timeout = collector, fault_dir, batch_timeout
+        self.finished = finished
         self.num_workers = collector.num_workers
 
     def batches(self):
-        return supervised(self.collector, self.fault_dir, self.batch_timeout)
+        return supervised(self.collector, self.fault_dir, self.batch_timeout, self.finished)
 
     def push(self, weights) -> None:
         push_weights(self.collector, weights, self.fault_dir)

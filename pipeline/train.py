@@ -240,11 +240,16 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         timeout=cfg.collector.timeout_s, pre_collect_hook=gate),
                 cfg.collector.batch_timeout_s,
             )
-            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s)
+            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=all_in)
         torch.set_num_threads(threads)
         return workers
 
     inserted_before = replay_buffer.frames_seen - progress.frames
+
+    def all_in() -> bool:
+        """Every frame of the run is in the buffer, some perhaps not yet yielded by the collector."""
+        return replay_buffer.frames_seen - inserted_before >= cfg.total_frames
+
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")
     start, start_frames, start_updates = time.monotonic(), progress.frames, learner.updates
@@ -263,7 +268,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
     with StopSignals() as stop:
         workers = None  # started at the loop's top, and again there after a failure
         try:
-            while progress.frames < cfg.total_frames:
+            while progress.frames < cfg.total_frames and not all_in():
                 try:
                     if workers is None:
                         workers = start_workers()
@@ -329,7 +334,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         if progress.frames >= cfg.total_frames:
                             break
                 except WorkerFailure as failure:
-                    if replay_buffer.frames_seen - inserted_before >= cfg.total_frames:
+                    if all_in():
                         # Every frame is in, some not yet yielded: sync workers wait for a round
                         # that the gate, at its cap, can no longer give them. The run is done.
                         log.warning("%s, with all %d frames in the buffer: the run ends here", failure, cfg.total_frames)

@@ -199,6 +199,7 @@ def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL,
         victim.send_signal(sig)
         finish(proc, 240)
         summary = summary_of(run_dir)
+        summary["finished_s"] = time.time() - killed_at
         assert summary["frames"] == total == summary["buffer_size"], summary
         assert summary["worker_restarts"] == 1, summary
         summary["detection_s"] = summary["worker_failures"][0]["detected_at"] - killed_at
@@ -232,9 +233,11 @@ def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkey
 
 def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tmp_path):
     """Sync workers deliver in rounds: after a restart, the last round could wait on a worker the
-    gate no longer admits, all frames already in the buffer. The run ended with exit 1 then."""
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=1600, total=4000, extra=("collector.sync=true", "collector.batch_timeout_s=10"))
+    gate no longer admits, all frames already in the buffer. The run ended with exit 1 then, and
+    later waited the batch timeout before ending."""
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=1600, total=4000, extra=("collector.sync=true", "collector.batch_timeout_s=90"))
     assert summary["exit_code"] == 0 and summary["updates"] == (4000 - 400) // 4, summary  # UTD 0.25 past 400
+    assert summary["finished_s"] < 90, summary
 
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
