@@ -20,7 +20,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -36,7 +35,9 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
+from collectors.envs import EnvError, inspect_env
 from losses import DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
+from pipeline.cli import Parser, positive_int
 from pipeline.learner import Learner, build_loss
 from pipeline.simulator import simulate, simulate_together
 
@@ -201,7 +202,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     busy (``top``: 33% steal), which no code can win back: per CPU second, the ratio says what
     the pipeline's own overhead costs, and ``worker_cpu_share`` how much CPU the workers got.
     """
-    from collectors.envs import CollectionShape, inspect_env
+    from collectors.envs import CollectionShape
     from collectors.factory import make_collector, shutdown_collector
     from pipeline.buffer import make_replay_buffer
     from pipeline.builder import make_learner, make_loss, make_worker_policy
@@ -477,26 +478,42 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
     plt.close(fig)
 
 
+#: What ``--parts`` takes.
+PARTS = {"simulator", "collection", "learner", "end_to_end", "ray"}
+
+
+def _sizes(text: str) -> list[int]:
+    return [positive_int(size) for size in text.split(",")]
+
+
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="offpolicy bench", description=__doc__.splitlines()[0])
+    parser = Parser(prog="offpolicy bench", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="eager only, batch 256, fewer rounds")
     parser.add_argument("--json", help="write the results to this JSON file")
     parser.add_argument("--algos", default="sac,td3,ddpg")
-    parser.add_argument("--batch-sizes", default=None, help="comma-separated (default 256,1024; --quick 256)")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--batch-sizes", type=_sizes, default=None, help="comma-separated (default 256,1024; --quick 256)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
                         help="comma-separated; also ray (the Ray backend, needs .[ray])")
-    parser.add_argument("--repeats", type=int, default=1,
+    parser.add_argument("--repeats", type=positive_int, default=1,
                         help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
-    if args.repeats < 1:
-        parser.error(f"--repeats: must be >= 1, got {args.repeats}")
+    parts = set(args.parts.split(","))
+    if parts - PARTS:
+        parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")
+    algos = args.algos.split(",")
+    if [a for a in algos if (a, "ours") not in LOSSES]:
+        parser.error(f"--algos: unknown algo {next(a for a in algos if (a, 'ours') not in LOSSES)!r}; accepted: sac, td3, ddpg")
+    if parts - {"learner"}:  # every other part steps the env
+        try:
+            inspect_env(args.env)
+        except EnvError as err:
+            parser.error(str(err))
     if args.threads:
         torch.set_num_threads(args.threads)
-    parts = set(args.parts.split(","))
     report: dict = {"machine": platform.platform(), "cpu_threads": torch.get_num_threads(), "torch": torch.__version__}
     sections = [f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"]
     collection: list[CollectionResult] = []
@@ -517,10 +534,10 @@ def main(argv: list[str]) -> int:
         devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
         compiled = [False] if args.quick else [False, True]
         impls = ("ours", "torchrl", "torchrl-sota")
-        configs = [(a, impl, c) for a in args.algos.split(",") for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
+        configs = [(a, impl, c) for a in algos for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
         batch_sizes = [256] if args.quick else [256, 1024]
         if args.batch_sizes:
-            batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+            batch_sizes = args.batch_sizes
         for device in devices:
             results += bench_learners(configs, batch_sizes, device, rounds=3 if args.quick else 5)
         report["learner"] = [asdict(r) for r in results]

@@ -21,6 +21,13 @@ def _train_help() -> str:
     return "usage: offpolicy train [key=value ...]\n\nGroups: algo=sac|td3|ddpg|sac_v1\n\nFields:\n" + "\n".join(rows)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with its errors in one line (it prints the usage before them)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _fail(message: str, code: int = 2) -> int:
     print(f"offpolicy: error: {message}", file=sys.stderr)
     return code
@@ -82,9 +89,9 @@ def _train(overrides: list[str]) -> int:
 
 
 def _eval(args: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="offpolicy eval")
+    parser = Parser(prog="offpolicy eval")
     parser.add_argument("run_dir")
-    parser.add_argument("--episodes", type=_positive_int, default=None, help="episodes to average (default: eval_episodes)")
+    parser.add_argument("--episodes", type=positive_int, default=None, help="episodes to average (default: eval_episodes)")
     ns = parser.parse_args(args)
     from pipeline.evaluate_run import evaluate_run
 
@@ -96,8 +103,11 @@ def _eval(args: list[str]) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value

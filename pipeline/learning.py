@@ -21,6 +21,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from pipeline.cli import Parser
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
 
 log = logging.getLogger("offpolicy")
@@ -29,10 +30,10 @@ INTERRUPTED = (130, 143)  # Ctrl-C, SIGTERM
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="offpolicy learning", description=__doc__.splitlines()[0])
+    parser = Parser(prog="offpolicy learning", description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="", help="comma-separated; default: every env of configs/learning.yaml")
     parser.add_argument("--algos", default=",".join(ALGOS))
-    parser.add_argument("--seeds", default="", help="comma-separated; default: the file's seeds")
+    parser.add_argument("--seeds", type=_seeds, default=None, help="comma-separated; default: the file's seeds")
     parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
     parser.add_argument("--out", default="runs/learning")
     parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
@@ -42,14 +43,17 @@ def main(argv: list[str]) -> int:
     envs = args.envs.split(",") if args.envs else list(grid["envs"])
     unknown = [e for e in envs if e not in grid["envs"]]
     if unknown:
-        raise SystemExit(f"offpolicy learning: error: --envs {unknown} not in configs/learning.yaml")
-    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else grid["seeds"]
+        parser.error(f"--envs {unknown} not in configs/learning.yaml")
+    algos = args.algos.split(",")
+    if set(algos) - set(ALGOS):
+        parser.error(f"--algos: unknown algo {sorted(set(algos) - set(ALGOS))[0]!r}; accepted: {', '.join(ALGOS)}")
+    seeds = args.seeds if args.seeds is not None else grid["seeds"]
     out = Path(args.out)
     results = []
     for env in envs:
         spec = grid["envs"][env]
         frames = args.frames or spec["frames"]
-        for algo in args.algos.split(","):
+        for algo in algos:
             for seed in seeds:
                 run_dir = out / env / f"{algo}-seed{seed}"
                 overrides = [*spec["overrides"], *spec.get("algo_overrides", {}).get(algo, []), *args.overrides]
@@ -79,6 +83,13 @@ def _finished(run_dir: Path, frames: int) -> bool:
         return False
     summary = json.loads(path.read_text())
     return summary["exit_code"] == 0 and summary["frames"] >= frames
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(seed) for seed in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"integers, comma-separated; got {text!r}") from None
 
 
 def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:

@@ -33,10 +33,28 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert (tmp_path / "bench.png").stat().st_size > 10_000
 
 
-def test_repeats_must_be_positive(capsys):
-    with pytest.raises(SystemExit):
-        main(["bench", "--repeats", "0"])
-    assert "--repeats" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    "args, culprit",
+    [
+        ("bench --repeats 0", "--repeats"),
+        ("bench --repeats x", "--repeats"),
+        ("bench --parts simulator,colection", "'colection'"),
+        ("bench --algos sac,sac2", "'sac2'"),
+        ("bench --batch-sizes 256,0", "--batch-sizes"),
+        ("bench --threads -1", "--threads"),
+        ("bench --parts simulator --env NoSuchEnv-v0", "NoSuchEnv-v0"),
+        ("bench --parts collection --env CartPole-v1", "CartPole-v1"),  # a discrete action space
+        ("learning --algos sac_v2", "'sac_v2'"),
+        ("learning --seeds 0,one", "--seeds"),
+        ("learning --envs NoSuchEnv-v0", "NoSuchEnv-v0"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_culprit(args, culprit, capsys):
+    with pytest.raises(SystemExit) as exit:
+        main(args.split())
+    assert exit.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and culprit in err, err
 
 
 def test_simulator_part_alone(tmp_path):
