@@ -23,4 +23,5 @@ loss: ""
 loss_kwargs: {}
 device: auto
 compile: false
+cuda_graphs: false       # with compile=true on a GPU: the update's kernels replayed as CUDA graphs
 threads: 0               # learner threads; 0: all it had (TorchRL's rule, cores - workers, was 18-26% slower at UTD 1)

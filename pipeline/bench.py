@@ -92,10 +92,13 @@ def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.devic
     kwargs = {"gamma": 0.99, "action_spec": spec}
     if impl.startswith("torchrl"):
         kwargs["loss_function"] = "l2"  # the papers' MSE, as ours
+    graphs = impl == "ours-cudagraphs"  # ours, compiled, its kernels replayed as CUDA graphs
     loss = build_loss(
-        LOSSES[algo, impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width), **kwargs
+        LOSSES[algo, "ours" if graphs else impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width),
+        **kwargs,
     )
-    learner = Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, fused=impl != "torchrl-sota")
+    learner = Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, cuda_graphs=graphs,
+                      fused=impl != "torchrl-sota")
     if impl == "torchrl-sota":
         learner.target_updater = SoftUpdate(learner.loss, tau=0.005)
     return learner
@@ -538,8 +541,10 @@ def main(argv: list[str]) -> int:
         batch_sizes = [256] if args.quick else [256, 1024]
         if args.batch_sizes:
             batch_sizes = args.batch_sizes
+        graphs = [] if args.quick else [(a, "ours-cudagraphs", True) for a in algos]
         for device in devices:
-            results += bench_learners(configs, batch_sizes, device, rounds=3 if args.quick else 5)
+            on_device = configs + (graphs if device.type == "cuda" else [])
+            results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
         report["learner"] = [asdict(r) for r in results]
         sections.append(markdown(results))
     if "end_to_end" in parts:

@@ -98,7 +98,8 @@ def resolve_device(name: str) -> torch.device:
 
 def make_learner(cfg: TrainConfig, loss: LossModule) -> Learner:
     return Learner(
-        loss, lr=cfg.algo.lr, tau=cfg.algo.tau, device=resolve_device(cfg.device), compile=cfg.compile
+        loss, lr=cfg.algo.lr, tau=cfg.algo.tau, device=resolve_device(cfg.device), compile=cfg.compile,
+        cuda_graphs=cfg.cuda_graphs,
     )
 
 

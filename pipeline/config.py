@@ -129,6 +129,10 @@ class TrainConfig:
     loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
     compile: bool = doc("torch.compile the loss forward", False)
+    cuda_graphs: bool = doc(
+        "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "
+        "(Inductor's cudagraph trees)", False
+    )
     threads: int = doc("torch threads of the learner; 0: as many as the process had (TorchRL's collectors would leave it cores − workers)", 0)
 
 
@@ -251,6 +255,10 @@ def validate(c: TrainConfig) -> None:
         )
     if c.loss_kwargs and not c.loss:
         raise ConfigError("loss_kwargs: set without loss=, whose constructor they are for")
+    if c.cuda_graphs and not c.compile:
+        raise ConfigError("cuda_graphs: needs compile=true (the graphs are Inductor's)")
+    if c.cuda_graphs and not _on_cuda(c.device):
+        raise ConfigError(f"cuda_graphs: needs the learner on a CUDA device, and device={c.device!r} is the CPU here")
     if c.threads < 0:
         raise ConfigError(f"threads: must be >= 0, got {c.threads}")
     if not 0 <= a.gamma <= 1:
@@ -290,6 +298,13 @@ def validate(c: TrainConfig) -> None:
         _check_cuda(c.device)
     if c.loss:
         load_loss_class(c.loss)
+
+
+def _on_cuda(device: str) -> bool:
+    """Whether the learner's ``device`` setting puts it on a GPU here."""
+    import torch
+
+    return device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
 
 
 def _check_cuda(device: str) -> None:

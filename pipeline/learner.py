@@ -86,6 +86,7 @@ class Learner:
         tau: float,
         device: torch.device,
         compile: bool = False,
+        cuda_graphs: bool = False,
         fused: bool = True,
     ):
         self.loss = loss.to(device)
@@ -106,7 +107,10 @@ class Learner:
             # B=256 on 2 threads, 180 → 190 updates/s.
             cpu = device.type == "cpu"
             options = {"fallback_random": cpu, "cpp_wrapper": cpu}
+            if cuda_graphs:  # the forward's and the backward's kernels replayed as CUDA graphs
+                options["triton.cudagraphs"] = True
             self.forward = torch.compile(loss, options=options)
+        self.cuda_graphs = compile and cuda_graphs
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False
@@ -117,6 +121,8 @@ class Learner:
         batch = batch.to(self.device, non_blocking=True)
         if not self._checked_isolation:
             self._check_isolation(batch)
+        if self.cuda_graphs:  # the last update's outputs, read already, may be overwritten
+            torch.compiler.cudagraph_mark_step_begin()
         out = self.forward(batch)
         terms = {k: v for k, v in out.items() if k.startswith("loss_")}
         self.optimizer.zero_grad(set_to_none=True)

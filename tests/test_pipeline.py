@@ -46,6 +46,8 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("env=HalfCheetah-v3", "env"),  # moved out of gymnasium: an ImportError when made
         ("loss=torchrl.objectives:DQNLoss", "loss"),  # a loss for another kind of networks
         ("algo=td3 algo.policy_noise=-0.2", "algo"),  # the loss's own check of its settings
+        ("cuda_graphs=true", "cuda_graphs"),  # without compile=true
+        ("cuda_graphs=true compile=true device=cpu", "cuda_graphs"),
         ("device=cuda:x", "device"),
         ("device=cuda:99", "device"),  # with CUDA or without
     ],
