@@ -72,50 +72,47 @@ def _no_batch(signum, frame):
     raise _NoBatch()
 
 
-#: How often a wait for a batch looks at the workers and at the run's end.
+#: How often a wait for a batch looks at the run's end and at its deadline.
 TICK_S = 1.0
-
-
-def _any_dead(collector) -> bool:
-    """Whether a worker has exited (a ``waitpid`` each), its fault report left for ``find_failure``."""
-    return any(not proc._closed and proc.exitcode is not None for proc in getattr(collector, "procs", []))
 
 
 def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda: False):
     """Iterate ``collector``, raising a ``WorkerFailure`` in place of TorchRL's bare error, and
     when no batch arrives within ``batch_timeout`` s (TorchRL waits forever on live but hung
-    workers). Each second of a wait, SIGALRM looks for a dead worker (TorchRL's sync collector
-    waits on one for ever) and asks ``finished()``: true once the run has all its frames, when
-    sync workers may wait for a round the gate no longer admits, and the iteration ends. Only a
-    look that ends the wait raises, so this runs in the main thread."""
+    workers). Each second of a wait, SIGALRM asks ``finished()``: true once the run has all its
+    frames (the callback then lets the workers go), when sync workers may wait for a round the
+    gate no longer admits, and the iteration ends. Only a look that ends the wait raises, and
+    only inside it, so this runs in the main thread."""
     batches = iter(collector)
-    cut = ""  # why the alarm ended the wait: "dead", "finished" or "hung"
-    deadline = 0.0
+    cut = ""  # why the alarm ended the wait: "finished" or "hung"
+    waiting, deadline = False, 0.0
 
     def tick(signum, frame):
         nonlocal cut
-        if _any_dead(collector):
-            cut = "dead"
-        elif finished():
+        if not waiting:
+            return
+        if finished():
             cut = "finished"
         elif time.monotonic() >= deadline:
             cut = "hung"
         else:
             return
-        signal.setitimer(signal.ITIMER_REAL, 0)
         raise _NoBatch()
 
     previous = signal.signal(signal.SIGALRM, tick)
     hung = WorkerFailure(-1, f"no worker delivered a batch within {batch_timeout:g} s")
+    interval = min(TICK_S, batch_timeout)
     try:
         while True:
             cut, deadline = "", time.monotonic() + batch_timeout
-            signal.setitimer(signal.ITIMER_REAL, TICK_S, TICK_S)
+            waiting = True
+            signal.setitimer(signal.ITIMER_REAL, interval, interval)
             try:
                 batch = next(batches)
             except StopIteration:
                 return
             except (RuntimeError, _NoBatch) as err:  # TorchRL may turn the alarm's into its own
+                waiting = False
                 failure = find_failure(collector, fault_dir)
                 if failure is not None:
                     raise failure from err
@@ -125,6 +122,7 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
                     raise hung from None
                 raise
             finally:
+                waiting = False
                 signal.setitimer(signal.ITIMER_REAL, 0)
             yield batch
     finally:

@@ -6,7 +6,6 @@ import copy
 import inspect
 
 import torch
-import torchrl.objectives
 from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule
 
@@ -39,11 +38,6 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     qvalue = make_qvalue(info.obs_dim, act_dim, **net)
     if cfg.loss:
         cls = load_loss_class(cfg.loss)
-        if stochastic and issubclass(cls, DETERMINISTIC_LOSSES):
-            raise ConfigError(
-                f"loss: {cls.__name__} trains a deterministic policy, and algo={a.name} builds a stochastic "
-                f"(tanh-normal) one: add algo=td3 or algo=ddpg"
-            )
     else:
         cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
     value = make_value(info.obs_dim, **net) if a.name == "sac_v1" or _needs_value(cls) else None
@@ -76,11 +70,6 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
         raise ConfigError(
             f"{field}: {cls.__name__} cannot be built from this actor, critic and settings ({described(err)})"
         ) from None
-
-
-#: Losses of a deterministic policy μ(s): given SAC's tanh-normal actor they would train its
-#: mode while the workers explore by sampling it.
-DETERMINISTIC_LOSSES = (TD3Loss, torchrl.objectives.DDPGLoss, torchrl.objectives.TD3Loss, torchrl.objectives.TD3BCLoss)
 
 
 def _needs_value(cls: type) -> bool:

@@ -164,7 +164,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     from hydra.errors import HydraException
 
     schema = OmegaConf.structured(TrainConfig)
-    chosen = [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0] == "algo"]
+    chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == "algo"]
     if base is None and (chosen or [AlgoConfig.name])[-1] in ALGOS:  # before Hydra, whose message names no algo
         _check_read((chosen or [AlgoConfig.name])[-1], overrides)
     try:
@@ -189,7 +189,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
 def _check_read(algo: str, overrides: list[str]) -> None:
     """An override of an ``algo.*`` field this algo does not read would be dropped silently."""
     for o in overrides:
-        key = o.split("=", 1)[0].lstrip("+~")
+        key = o.partition("=")[0].lstrip("+~")
         name = key.removeprefix("algo.")
         if name != key and name not in READS[algo] and name in AlgoConfig.__dataclass_fields__:
             readers = ", ".join(a for a in ALGOS if name in READS[a])
@@ -297,7 +297,22 @@ def validate(c: TrainConfig) -> None:
     if c.device.startswith("cuda"):
         _check_cuda(c.device)
     if c.loss:
-        load_loss_class(c.loss)
+        cls = load_loss_class(c.loss)
+        if a.name in ("sac", "sac_v1") and _deterministic(cls):
+            raise ConfigError(
+                f"loss: {cls.__name__} trains a deterministic policy, and algo={a.name} builds a stochastic "
+                f"(tanh-normal) one: add algo=td3 or algo=ddpg"
+            )
+
+
+def _deterministic(cls: type) -> bool:
+    """A loss of a deterministic policy μ(s): given SAC's tanh-normal actor it would train the
+    actor's mode while the workers explore by sampling it."""
+    import torchrl.objectives as trl
+
+    from losses import TD3Loss  # DDPGLoss is one
+
+    return issubclass(cls, (TD3Loss, trl.DDPGLoss, trl.TD3Loss, trl.TD3BCLoss))
 
 
 def _on_cuda(device: str) -> bool:

@@ -16,7 +16,8 @@ def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, flo
     saved = run_dir / "config.yaml"
     if not saved.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
-    cfg = compose(["device=cpu"], base=saved)  # eval acts on the CPU, wherever the run trained
+    # Eval acts on the CPU, wherever and however the run trained: no compilation, no CUDA graphs.
+    cfg = compose(["device=cpu", "compile=false", "cuda_graphs=false"], base=saved)
     try:
         _, state = Checkpointer(run_dir / "checkpoints").load_latest()
     except FileNotFoundError as err:

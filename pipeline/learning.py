@@ -49,6 +49,14 @@ def main(argv: list[str]) -> int:
         parser.error(f"--algos: unknown algo {sorted(set(algos) - set(ALGOS))[0]!r}; accepted: {', '.join(ALGOS)}")
     seeds = args.seeds if args.seeds is not None else grid["seeds"]
     out = Path(args.out)
+    if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
+        for env in envs:
+            for algo in algos:
+                spec = grid["envs"][env]
+                try:
+                    _config(env, algo, seeds[0], args.frames or spec["frames"], out, _overrides(spec, algo, args.overrides))
+                except ConfigError as err:
+                    parser.error(f"{env}, algo={algo}: {err}")
     results = []
     for env in envs:
         spec = grid["envs"][env]
@@ -56,7 +64,7 @@ def main(argv: list[str]) -> int:
         for algo in algos:
             for seed in seeds:
                 run_dir = out / env / f"{algo}-seed{seed}"
-                overrides = [*spec["overrides"], *spec.get("algo_overrides", {}).get(algo, []), *args.overrides]
+                overrides = _overrides(spec, algo, args.overrides)
                 if not args.report_only:
                     cfg = _config(env, algo, seed, frames, run_dir, overrides)
                     _check_same_setup(run_dir, cfg)
@@ -85,6 +93,11 @@ def _finished(run_dir: Path, frames: int) -> bool:
     return summary["exit_code"] == 0 and summary["frames"] >= frames
 
 
+def _overrides(spec: dict, algo: str, extra: list[str]) -> list[str]:
+    """An env's overrides from configs/learning.yaml, the algo's own there, then the command line's."""
+    return [*spec["overrides"], *spec.get("algo_overrides", {}).get(algo, []), *extra]
+
+
 def _seeds(text: str) -> list[int]:
     try:
         return [int(seed) for seed in text.split(",")]
@@ -93,14 +106,11 @@ def _seeds(text: str) -> list[int]:
 
 
 def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:
-    try:
-        return compose([
-            f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
-            f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
-            f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
-        ])
-    except ConfigError as err:
-        raise SystemExit(f"offpolicy learning: error: {err}") from None
+    return compose([
+        f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
+        f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
+        f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
+    ])
 
 
 #: Fields that do not change what a run learns: where it lives, how it reports, how it is scheduled.

@@ -240,7 +240,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         timeout=cfg.collector.timeout_s, pre_collect_hook=gate),
                 cfg.collector.batch_timeout_s,
             )
-            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=all_in)
+            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=finished)
         torch.set_num_threads(threads)
         return workers
 
@@ -249,6 +249,13 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
     def all_in() -> bool:
         """Every frame of the run is in the buffer, some perhaps not yet yielded by the collector."""
         return replay_buffer.frames_seen - inserted_before >= cfg.total_frames
+
+    def finished() -> bool:
+        """``all_in()``; the workers still waiting at the gate are then let go, to stop."""
+        if not all_in():
+            return False
+        gate.close()
+        return True
 
     written = replay_buffer.write_count
     bar = tqdm(total=cfg.total_frames, initial=progress.frames, disable=not cfg.logger.progress, unit="frame")

@@ -74,3 +74,14 @@ def test_simulators_at_once_are_measured_together_and_end():
 
     assert simulate_together("Pendulum-v1", 2, 0.5) > 1000
     assert not multiprocessing.active_children()
+
+
+def test_a_bad_set_up_stops_the_learning_grid_before_any_run_trains(tmp_path, capsys):
+    """TD3 reads algo.policy_delay and DDPG does not: the grid stops before TD3's run starts."""
+    with pytest.raises(SystemExit) as exit:
+        main(["learning", "--envs", "Pendulum-v1", "--algos", "td3,ddpg", "--frames", "1200", "--out", str(tmp_path),
+              "algo.policy_delay=3"])
+    assert exit.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "algo=ddpg" in err and "algo.policy_delay" in err, err
+    assert not list(tmp_path.iterdir()), "no run may start"

@@ -24,6 +24,7 @@ from pipeline.buffer import BatchesAhead, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, rng_state, set_rng_state
 from pipeline.config import compose
+from pipeline.evaluate_run import evaluate_run
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 CUDA = torch.device("cuda")
@@ -85,8 +86,11 @@ def test_updates_on_cuda_move_every_network(algo, impl, compiled):
 
 
 def test_cuda_graph_updates_take_the_compiled_steps():
-    """``cuda_graphs``: the same steps as the compiled update (DDPG draws no noise), with each
-    update's scalars still readable after the next one overwrote the graphs' outputs."""
+    """``cuda_graphs``: the same steps as the compiled update (DDPG draws no noise), replayed as
+    graphs (Inductor skipped none)."""
+    from torch._dynamo.utils import counters
+
+    counters.clear()
     torch.manual_seed(0)
     compiled = make_bench_learner("ddpg", "ours", True, CUDA)
     graphs = make_bench_learner("ddpg", "ours-cudagraphs", True, CUDA)
@@ -100,12 +104,15 @@ def test_cuda_graph_updates_take_the_compiled_steps():
         torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
     for p_compiled, p_graphs in zip(compiled.loss.parameters(), graphs.loss.parameters()):
         torch.testing.assert_close(p_graphs.detach(), p_compiled.detach(), rtol=1e-4, atol=1e-5)
+    assert counters["inductor"]["cudagraph_skips"] == 0, dict(counters["inductor"])
 
 
-def test_training_with_cuda_graphs(tmp_path):
+def test_training_with_cuda_graphs_and_its_evaluation(tmp_path):
     summary = run(tmp_path, "device=cuda", "compile=true", "cuda_graphs=true", "total_frames=1200", "eval_every=600")
     assert summary["exit_code"] == 0 and summary["updates"] >= 700 and summary["policy_version"] >= 7, summary
     assert not children()
+    mean, _, episodes = evaluate_run(Path(summary["run_dir"]), 1)  # on the CPU, without graphs
+    assert episodes == 1 and mean == mean
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])

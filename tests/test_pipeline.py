@@ -37,9 +37,10 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("algo.lr=inf", "algo.lr"),
         ("algo=td3 algo.exploration_noise=-0.1", "algo.exploration_noise"),
         ("+algo.policy_delay=3", "algo.policy_delay"),  # a TD3 field: SAC would drop it
-        ("algo=td3 algo.alpha_init=0.5", "algo.alpha_init"),  # a SAC field
+        ("algo=td3 +algo.alpha_init=0.5", "algo.alpha_init"),  # a SAC field
         ("algo=ddpg algo.num_qvalue_nets=3", "algo.num_qvalue_nets"),  # DDPG has one critic
-        ("algo.exploration_noise=0.3", "algo.exploration_noise"),  # SAC explores by sampling
+        ("+algo.exploration_noise=0.3", "algo.exploration_noise"),  # SAC explores by sampling
+        ("algo", "algo"),  # no value
         ("loss=torchrl.objectives:TD3Loss", "loss"),  # a deterministic loss, SAC's stochastic actor
         ("+loss_kwargs.loss_function=l2", "loss_kwargs"),  # without loss=
         ("loss=torchrl.objectives:SACLoss +loss_kwargs.loss_functoin=l2", "loss_kwargs.loss_functoin"),

@@ -6,7 +6,7 @@ tau: 0.005
 batch_size: 256
 width: 256
 depth: 2
-num_qvalue_nets: 1
+num_qvalue_nets: 1     # these three are DDPG's, fixed by DDPGLoss: an override stops (algo=td3 sets them)
 policy_delay: 1
 policy_noise: 0.0
 exploration_noise: 0.1
