@@ -88,7 +88,7 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
     waiting, deadline = False, 0.0
 
     def tick(signum, frame):
-        nonlocal cut
+        nonlocal cut, waiting
         if not waiting:
             return
         if finished():
@@ -97,6 +97,7 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
             cut = "hung"
         else:
             return
+        waiting = False  # once: TorchRL's shutdown on the way out is not cut again
         raise _NoBatch()
 
     previous = signal.signal(signal.SIGALRM, tick)
