@@ -508,8 +508,9 @@ def main(argv: list[str]) -> int:
     if parts - PARTS:
         parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")
     algos = args.algos.split(",")
-    if [a for a in algos if (a, "ours") not in LOSSES]:
-        parser.error(f"--algos: unknown algo {next(a for a in algos if (a, 'ours') not in LOSSES)!r}; accepted: sac, td3, ddpg")
+    unknown = [a for a in algos if (a, "ours") not in LOSSES]
+    if unknown:
+        parser.error(f"--algos: unknown algo {unknown[0]!r}; accepted: sac, td3, ddpg")
     if parts - {"learner"}:  # every other part steps the env
         try:
             inspect_env(args.env)

@@ -164,9 +164,9 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     from hydra.errors import HydraException
 
     schema = OmegaConf.structured(TrainConfig)
-    chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == "algo"]
-    if base is None and (chosen or [AlgoConfig.name])[-1] in ALGOS:  # before Hydra, whose message names no algo
-        _check_read((chosen or [AlgoConfig.name])[-1], overrides)
+    chosen = [AlgoConfig.name, *(o.partition("=")[2] for o in overrides if o.partition("=")[0] == "algo")][-1]
+    if base is None and chosen in ALGOS:  # before Hydra, whose message names no algo
+        _check_read(chosen, overrides)
     try:
         if base is None:
             with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
@@ -182,7 +182,8 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
         key = getattr(err, "full_key", None) or ""
         raise ConfigError(f"{key}: {str(err).splitlines()[0]}" if key else str(err).splitlines()[0]) from None
     validate(config)
-    _check_read(config.algo.name, overrides)
+    if base is not None:  # a resumed run's algo is the saved one
+        _check_read(config.algo.name, overrides)
     return config
 
 
