@@ -501,9 +501,15 @@ def main(argv: list[str]) -> int:
                         help="comma-separated; also ray (the Ray backend, needs .[ray])")
     parser.add_argument("--repeats", type=positive_int, default=1,
                         help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
+    parser.add_argument("--e2e-frames", type=positive_int, default=None,
+                        help=f"frames of each end-to-end run (default {E2E_FRAMES:,}; --quick 1,000): a longer run "
+                             "pays its start-up over more frames")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
+    e2e_frames = args.e2e_frames or (1000 if args.quick else E2E_FRAMES)
+    if e2e_frames < 1000:  # past the 256 frames of warm-up, with a middle half to time
+        parser.error(f"--e2e-frames: must be >= 1000, got {e2e_frames}")
     parts = set(args.parts.split(","))
     if parts - PARTS:
         parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")
@@ -562,7 +568,7 @@ def main(argv: list[str]) -> int:
         # Stable-Baselines3 right before the runs and after each round of them (full runs only,
         # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
         sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
-        frames = 1000 if args.quick else E2E_FRAMES
+        frames = e2e_frames
         rounds: dict[str, list[dict]] = {name: [] for name in setups}
         for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
             for name, kwargs in setups.items():
@@ -583,7 +589,7 @@ def main(argv: list[str]) -> int:
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
-        frames = 1000 if args.quick else E2E_FRAMES  # the process run it is compared with
+        frames = e2e_frames  # the process run it is compared with
         settle()
         e2e = report.get("end_to_end") or bench_end_to_end(args.env, frames, rate)
         ray_e2e = bench_end_to_end(args.env, frames, rate, backend="ray")

@@ -12,7 +12,7 @@ from pipeline.cli import main
 @pytest.mark.slow
 def test_quick_bench_writes_every_part(tmp_path):
     out = tmp_path / "bench"
-    argv = ["bench", "--quick", "--algos", "sac", "--env", "Pendulum-v1", "--repeats", "2",
+    argv = ["bench", "--quick", "--algos", "sac", "--env", "Pendulum-v1", "--repeats", "2", "--e2e-frames", "1200",
             "--json", f"{out}.json", "--md", f"{out}.md", "--plot", f"{out}.png"]
     assert main(argv) == 0
     report = json.loads((tmp_path / "bench.json").read_text())
@@ -23,7 +23,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
-    assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"]) == (2, 1, 200)
+    assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"], e2e["frames"]) == (2, 1, 200, 1200)
     assert e2e["learner_threads"] >= 1 and e2e["learner_only_same_threads_updates_per_s"] > 0
     assert e2e["learner_only_before_updates_per_s"] > 0 and e2e["fraction_of_learner_only_around"] > 0
     assert e2e["updates_per_s_steady"] > 0 and e2e["fraction_of_learner_only_around_steady"] > 0
@@ -42,6 +42,7 @@ def test_quick_bench_writes_every_part(tmp_path):
         ("bench --algos sac,sac2", "'sac2'"),
         ("bench --batch-sizes 256,0", "--batch-sizes"),
         ("bench --threads -1", "--threads"),
+        ("bench --e2e-frames 256", "--e2e-frames"),
         ("bench --parts simulator --env NoSuchEnv-v0", "NoSuchEnv-v0"),
         ("bench --parts collection --env CartPole-v1", "CartPole-v1"),  # a discrete action space
         ("learning --algos sac_v2", "'sac_v2'"),
