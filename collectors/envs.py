@@ -17,6 +17,7 @@ from torchrl.data import Bounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
 
 from collectors.guard import EnvGuard, VectorEnvGuard, described, die_with_parent
+from collectors.mujoco_log import gym_make
 
 
 class EnvError(ValueError):
@@ -136,7 +137,7 @@ def _itself(env: gym.Env) -> gym.Env:
 
 
 def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:
-    env = gym.make(env_id)
+    env = gym_make(env_id)
     if worker is None:
         return env
     return EnvGuard(env, worker.worker, index, worker.fault_dir, worker.non_finite)
@@ -173,7 +174,7 @@ def inspect_env(env_id: str) -> EnvInfo:
     except gym.error.Error as err:
         raise EnvError(f"env: unknown gymnasium id {env_id!r} ({str(err).splitlines()[0]})") from None
     try:
-        probe = gym.make(env_id)
+        probe = gym_make(env_id)
     except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
         raise EnvError(f"env: cannot make {env_id!r} ({described(err)})") from None
     try:

@@ -10,14 +10,14 @@ import multiprocessing
 import time
 from queue import Empty
 
-import gymnasium as gym
+from collectors.mujoco_log import gym_make
 
 
 def simulate(env_id: str, seconds: float, barrier=None) -> tuple[int, float, float]:
     """Steps of the raw env in ``seconds``, random actions, resets included: (steps, wall
     seconds, CPU seconds of this process). With a ``barrier``, the clock starts when every
     party has built its env."""
-    env = gym.make(env_id)
+    env = gym_make(env_id)
     env.reset(seed=0)
     actions = [env.action_space.sample() for _ in range(1000)]
     if barrier is not None:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 
@@ -54,3 +59,24 @@ def test_a_worker_shares_its_model_unless_told_not_to(tmp_path):
 
     assert models(True) == 1
     assert models(False) == 3
+
+
+def test_mujoco_warnings_go_to_logging_not_to_a_log_file(tmp_path):
+    """MuJoCo's own handler appends each warning to MUJOCO_LOG.TXT in the working directory and
+    prints it: MuJoCo 4's deprecation of gymnasium's HalfCheetah XML did so for every env. That
+    one is dropped; a real warning (an unstable simulation) is logged, with no file written."""
+    code = (
+        "import mujoco, numpy as np\n"
+        "from collectors.envs import make_env\n"
+        "from collectors.mujoco_log import gym_make\n"
+        "make_env('HalfCheetah-v5', 2).rollout(3)\n"
+        "sim = gym_make('Hopper-v5').unwrapped\n"
+        "sim.data.qpos[0] = np.nan\n"
+        "mujoco.mj_step(sim.model, sim.data)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "settotalmass" not in done.stdout + done.stderr
+    assert "MuJoCo: Nan, Inf or huge value in QPOS" in done.stderr
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

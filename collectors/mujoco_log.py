@@ -1,0 +1,32 @@
+"""MuJoCo's warnings, sent to ``logging``. A light module (gymnasium and mujoco only): the
+bench's simulator processes, which start without torch, use it too."""
+
+from __future__ import annotations
+
+import logging
+
+import gymnasium as gym
+import mujoco
+
+log = logging.getLogger(__name__)
+
+#: MuJoCo 4 deprecates an attribute of gymnasium's own HalfCheetah XML, at each model load.
+GYMNASIUM_ASSET_DEPRECATIONS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def gym_make(env_id: str) -> gym.Env:
+    """``gymnasium.make``, with MuJoCo's warnings sent to ``logging``.
+
+    MuJoCo's own handler prints each warning and appends it to a MUJOCO_LOG.TXT in the working
+    directory: with MuJoCo 4, every HalfCheetah env loaded wrote the deprecation above there (8 MB
+    over the tests). Those deprecations of gymnasium's assets, which no user can act on, are
+    dropped; a handler the user set stays.
+    """
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+    return gym.make(env_id)
+
+
+def _mujoco_warning(message: str) -> None:
+    if not message.startswith(GYMNASIUM_ASSET_DEPRECATIONS):
+        log.warning("MuJoCo: %s", message)
