@@ -19,8 +19,8 @@ def gym_make(env_id: str) -> gym.Env:
 
     MuJoCo's own handler prints each warning and appends it to a MUJOCO_LOG.TXT in the working
     directory: with MuJoCo 4, every HalfCheetah env loaded wrote the deprecation above there (8 MB
-    over the tests). Those deprecations of gymnasium's assets, which no user can act on, are
-    dropped; a handler the user set stays.
+    in a day of test and bench runs). That deprecation of gymnasium's asset is logged at debug
+    level only; a handler the user set stays.
     """
     if mujoco.get_mju_user_warning() is None:
         mujoco.set_mju_user_warning(_mujoco_warning)
@@ -28,5 +28,6 @@ def gym_make(env_id: str) -> gym.Env:
 
 
 def _mujoco_warning(message: str) -> None:
-    if not message.startswith(GYMNASIUM_ASSET_DEPRECATIONS):
-        log.warning("MuJoCo: %s", message)
+    """Called from MuJoCo's C code: an exception here would turn the warning into a MuJoCo error."""
+    level = logging.DEBUG if message.startswith(GYMNASIUM_ASSET_DEPRECATIONS) else logging.WARNING
+    log.log(level, "MuJoCo: %s", message)

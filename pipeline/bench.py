@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -314,8 +315,10 @@ def bench_end_to_end(
 #: reading of the learner alone) of the learner alone against 92% and 89% at 2 x 32, with a
 #: policy lag of 2.4 versions against 4.0; eager, 92% and 90% against 92% and 92%.
 BATCHED_SHAPE = (1, 64)
-#: Frames of a full run's end-to-end runs: the steady half of 4,000 lasted 11 s at 175 updates/s.
-E2E_FRAMES = 8000
+#: Frames of a full run's end-to-end runs. The start-up (the workers' 3.5 s, a compilation's 2.9 s)
+#: took 10-20% of a run of 8,000 frames: over 40,000 (4-7 min here) a whole run's rate is what a
+#: long training sees, and the compiled 1 x 64 run read 90% of the learner alone.
+E2E_FRAMES = 40_000
 
 
 def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
@@ -485,6 +488,14 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 PARTS = {"simulator", "collection", "learner", "end_to_end", "ray"}
 
 
+def _e2e_frames(text: str) -> int:
+    """Past the end-to-end runs' 256 frames of warm-up, with a middle half left to time."""
+    frames = positive_int(text)
+    if frames < 1000:
+        raise argparse.ArgumentTypeError(f"must be >= 1000, got {frames}")
+    return frames
+
+
 def _sizes(text: str) -> list[int]:
     return [positive_int(size) for size in text.split(",")]
 
@@ -501,15 +512,13 @@ def main(argv: list[str]) -> int:
                         help="comma-separated; also ray (the Ray backend, needs .[ray])")
     parser.add_argument("--repeats", type=positive_int, default=1,
                         help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
-    parser.add_argument("--e2e-frames", type=positive_int, default=None,
+    parser.add_argument("--e2e-frames", type=_e2e_frames, default=None,
                         help=f"frames of each end-to-end run (default {E2E_FRAMES:,}; --quick 1,000): a longer run "
                              "pays its start-up over more frames")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
-    e2e_frames = args.e2e_frames or (1000 if args.quick else E2E_FRAMES)
-    if e2e_frames < 1000:  # past the 256 frames of warm-up, with a middle half to time
-        parser.error(f"--e2e-frames: must be >= 1000, got {e2e_frames}")
+    e2e_frames = args.e2e_frames if args.e2e_frames is not None else 1000 if args.quick else E2E_FRAMES
     parts = set(args.parts.split(","))
     if parts - PARTS:
         parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")
@@ -568,11 +577,10 @@ def main(argv: list[str]) -> int:
         # Stable-Baselines3 right before the runs and after each round of them (full runs only,
         # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
         sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
-        frames = e2e_frames
         rounds: dict[str, list[dict]] = {name: [] for name in setups}
         for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
             for name, kwargs in setups.items():
-                rounds[name].append(bench_end_to_end(args.env, frames, rate(kwargs.get("compile", False)), **kwargs))
+                rounds[name].append(bench_end_to_end(args.env, e2e_frames, rate(kwargs.get("compile", False)), **kwargs))
             if sb3_runs and sb3_runs[0] is not None:
                 settle()
                 sb3_runs.append(bench_sb3(args.env, 2000))
@@ -589,14 +597,13 @@ def main(argv: list[str]) -> int:
             sections.append(_end_to_end_line(e2e, sb3, args.quick))
     if "ray" in parts:
         rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
-        frames = e2e_frames  # the process run it is compared with
         settle()
-        e2e = report.get("end_to_end") or bench_end_to_end(args.env, frames, rate)
-        ray_e2e = bench_end_to_end(args.env, frames, rate, backend="ray")
+        e2e = report.get("end_to_end") or bench_end_to_end(args.env, e2e_frames, rate)  # the process run
+        ray_e2e = bench_end_to_end(args.env, e2e_frames, rate, backend="ray")
         report["ray"] = ray = {"process": e2e, "ray": ray_e2e, "buffers": bench_ray_buffers(args.env)}
         b = ray["buffers"]
         sections.append(
-            f"Ray backend (SAC, {args.env}, UTD 1, {frames} frames, local Ray with 2 CPUs): "
+            f"Ray backend (SAC, {args.env}, UTD 1, {e2e_frames} frames, local Ray with 2 CPUs): "
             f"{ray_e2e['env_frames_per_s']:.1f} frames/s against {e2e['env_frames_per_s']:.1f} with processes "
             f"({ray_e2e['env_frames_per_s'] / e2e['env_frames_per_s']:.2f}×); policy lag {ray_e2e['policy_lag_mean']:.2f} "
             f"versions. Learner's data cost per update: local buffer {b['local_ms_per_update']:.2f} ms "

@@ -1,6 +1,6 @@
 """The simulator limit: raw gymnasium steps/s, alone and with several processes at once.
 
-A light module (gymnasium only), so that the processes spawned to step the env at the same
+A light module (gymnasium and mujoco only), so that the processes spawned to step the env at the same
 time start in a second, without torch.
 """
 

@@ -8,9 +8,11 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from collectors.envs import WorkerSpec, make_env, share_mujoco_model
+from collectors.mujoco_log import gym_make
 
 
 def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
@@ -21,7 +23,7 @@ def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
 
 def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
     actions = np.random.default_rng(0).uniform(-1, 1, (3, 60, 6)).astype(np.float32)
-    shared = [gym.make("HalfCheetah-v5") for _ in range(3)]
+    shared = [gym_make("HalfCheetah-v5") for _ in range(3)]
     shared[2].unwrapped.data.qpos[0] = 0.5  # state an env set up before sharing is kept
     assert share_mujoco_model(shared) == 3
     assert shared[2].unwrapped.data.qpos[0] == 0.5
@@ -33,12 +35,12 @@ def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
         for i, env in enumerate(shared):
             trajectories[i].append(env.step(actions[i, t])[0])
     for i in range(3):
-        alone = _trajectory(gym.make("HalfCheetah-v5"), i, actions[i])
+        alone = _trajectory(gym_make("HalfCheetah-v5"), i, actions[i])
         np.testing.assert_array_equal(np.stack(trajectories[i]), alone)
 
 
 def test_a_model_that_differs_from_the_first_keeps_its_own():
-    envs = [gym.make("HalfCheetah-v5") for _ in range(3)]
+    envs = [gym_make("HalfCheetah-v5") for _ in range(3)]
     envs[1].unwrapped.model.body_mass[1] *= 2
     heavy = envs[1].unwrapped.model
     assert share_mujoco_model(envs) == 2
@@ -47,7 +49,7 @@ def test_a_model_that_differs_from_the_first_keeps_its_own():
 
 
 def test_envs_without_a_mujoco_model_are_left_alone():
-    envs = [gym.make("Pendulum-v1") for _ in range(2)]
+    envs = [gym_make("Pendulum-v1") for _ in range(2)]
     assert share_mujoco_model(envs) == 0
 
 
@@ -74,9 +76,22 @@ def test_mujoco_warnings_go_to_logging_not_to_a_log_file(tmp_path):
         "sim.data.qpos[0] = np.nan\n"
         "mujoco.mj_step(sim.model, sim.data)\n"
     )
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
     done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "settotalmass" not in done.stdout + done.stderr
     assert "MuJoCo: Nan, Inf or huge value in QPOS" in done.stderr
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_a_mujoco_warning_handler_the_user_set_stays():
+    def mine(message):
+        pass
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(mine)
+    try:
+        gym_make("Hopper-v5").close()
+        assert mujoco.get_mju_user_warning() is mine
+    finally:
+        mujoco.set_mju_user_warning(previous)
