@@ -79,13 +79,31 @@ class ProcessWorkers:
     ``batches()`` yields once per batch a worker has inserted into the shared buffer itself.
     """
 
-    def __init__(self, collector, fault_dir: Path, batch_timeout: float, finished=lambda: False):
+    def __init__(self, collector, fault_dir: Path, batch_timeout: float, finished=lambda: False, write_lock=None):
         self.collector, self.fault_dir, self.batch_timeout = collector, fault_dir, batch_timeout
-        self.finished = finished
+        self.finished, self.write_lock = finished, write_lock
         self.num_workers = collector.num_workers
 
     def batches(self):
-        return supervised(self.collector, self.fault_dir, self.batch_timeout, self.finished)
+        try:
+            yield from supervised(self.collector, self.fault_dir, self.batch_timeout, self.finished)
+        except WorkerFailure as failure:
+            raise self._blocker_of(failure) or failure from None
+
+    def _blocker_of(self, failure: WorkerFailure) -> WorkerFailure | None:
+        """The live worker holding the buffer's write lock, when the worker that died had waited
+        on it: a worker SIGSTOPped mid-write hangs, and its peer's extend gives up after
+        ``collector.timeout_s`` and exits, before the learner next needs the lock."""
+        holder = self.write_lock.holder if self.write_lock is not None else 0
+        pids = [proc.pid for proc in self.collector.procs]
+        if failure.worker < 0 or failure.fault is not None or holder not in pids or pids.index(holder) == failure.worker:
+            return None
+        worker = pids.index(holder)
+        proc = self.collector.procs[worker]
+        if proc._closed or not proc.is_alive():
+            return None
+        return WorkerFailure(worker, f"blocked the replay buffer (worker {failure.worker} {failure.reason} "
+                                     "waiting for the write lock it holds)")
 
     def push(self, weights) -> None:
         push_weights(self.collector, weights, self.fault_dir)

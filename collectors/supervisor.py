@@ -112,7 +112,9 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
                 batch = next(batches)
             except StopIteration:
                 return
-            except (RuntimeError, _NoBatch) as err:  # TorchRL may turn the alarm's into its own
+            # TorchRL may turn the alarm's into its own RuntimeError; after a worker died, its
+            # clean-up raises ValueError closing a SIGSTOPped one (a SIGTERM waits on it).
+            except (RuntimeError, ValueError, _NoBatch) as err:
                 waiting = False
                 failure = find_failure(collector, fault_dir)
                 if failure is not None:

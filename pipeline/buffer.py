@@ -60,6 +60,11 @@ class OwnedLock:
         self._owner.value = 0
         self._lock.release()
 
+    @property
+    def holder(self) -> int:
+        """The pid that holds the lock, 0 when it is free."""
+        return self._owner.value
+
 
 def _alive(pid: int) -> bool:
     """Whether ``pid`` runs; a zombie (a dead worker not yet joined) counts as dead."""

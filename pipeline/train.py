@@ -240,7 +240,8 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         timeout=cfg.collector.timeout_s, pre_collect_hook=gate),
                 cfg.collector.batch_timeout_s,
             )
-            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=finished)
+            workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=finished,
+                                     write_lock=replay_buffer.write_lock)
         torch.set_num_threads(threads)
         return workers
 

@@ -187,6 +187,43 @@ def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
     assert time.monotonic() - start < 2
 
 
+class _CleanUpFailed:
+    """A collector whose iterator fails as TorchRL 0.14.1's does when a worker died beside a
+    SIGSTOPped one: its clean-up SIGTERMs the stopped worker, then cannot close it."""
+
+    def __init__(self, procs):
+        self.procs, self.num_workers = procs, len(procs)
+
+    def __iter__(self):
+        yield from ()  # a generator, as TorchRL's: the error comes at the first next()
+        raise ValueError("Cannot close a process while it is still running. You should first call join() or terminate().")
+
+
+def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_path):
+    """Worker 0, SIGSTOPped mid-write, holds the buffer's write lock; worker 1's extend gives up
+    after collector.timeout_s and exits. The run used to end on TorchRL's ValueError; now the
+    failure names worker 0, which the restart then kills."""
+    from collectors.factory import ProcessWorkers
+    from collectors.supervisor import WorkerFailure
+
+    context = multiprocessing.get_context("spawn")
+    writer, waiter = context.Process(target=time.sleep, args=(60,)), context.Process(target=sys.exit, args=(1,))
+    for proc in (writer, waiter):
+        proc.start()
+    waiter.join(30)
+    lock = OwnedLock(timeout=5)
+    lock._owner.value = writer.pid  # as the stopped writer left it
+    try:
+        workers = ProcessWorkers(_CleanUpFailed([writer, waiter]), tmp_path, batch_timeout=10, write_lock=lock)
+        with pytest.raises(WorkerFailure) as failure:
+            next(iter(workers.batches()))
+        assert failure.value.worker == 0, failure.value
+        assert "blocked the replay buffer" in failure.value.reason and "worker 1 exited with code 1" in failure.value.reason
+    finally:
+        writer.kill()
+        writer.join(10)
+
+
 def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5,
                                extra: tuple[str, ...] = ()) -> dict:
     """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
