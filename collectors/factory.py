@@ -95,12 +95,11 @@ class ProcessWorkers:
         on it: a worker SIGSTOPped mid-write hangs, and its peer's extend gives up after
         ``collector.timeout_s`` and exits, before the learner next needs the lock."""
         holder = self.write_lock.holder if self.write_lock is not None else 0
-        pids = [proc.pid for proc in self.collector.procs]
-        if failure.worker < 0 or failure.fault is not None or holder not in pids or pids.index(holder) == failure.worker:
+        pids = self._pids()
+        if not holder or failure.worker < 0 or failure.fault is not None or holder not in pids:
             return None
         worker = pids.index(holder)
-        proc = self.collector.procs[worker]
-        if proc._closed or not proc.is_alive():
+        if worker == failure.worker or not self.collector.procs[worker].is_alive():
             return None
         return WorkerFailure(worker, f"blocked the replay buffer (worker {failure.worker} {failure.reason} "
                                      "waiting for the write lock it holds)")
@@ -117,9 +116,13 @@ class ProcessWorkers:
             return fn()
         except WriteLockLost as lost:
             self.check()
-            pids = [proc.pid for proc in self.collector.procs]
+            pids = self._pids()
             worker = pids.index(lost.pid) if lost.pid in pids else -1
             raise WorkerFailure(worker, f"blocked the replay buffer ({lost})") from None
+
+    def _pids(self) -> list[int | None]:
+        """Each worker's pid; None for one TorchRL has closed (its pid is gone with it)."""
+        return [None if proc._closed else proc.pid for proc in self.collector.procs]
 
     def kill(self) -> None:
         """SIGKILL every worker still alive: before a restart, so that TorchRL's shutdown never
