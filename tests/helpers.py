@@ -29,10 +29,24 @@ def run(tmp_path: Path, *overrides: str, name: str = "run") -> dict:
     return train(cfg)
 
 
+def command_line(p: psutil.Process) -> str:
+    """``p``'s command line; "" once it has exited (a zombie has none), between listing and reading."""
+    try:
+        return " ".join(p.cmdline())
+    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+        return ""
+
+
+def _live(procs: list[psutil.Process]) -> list[tuple[psutil.Process, str]]:
+    """Those of ``procs`` still running, with their command lines, less multiprocessing's
+    resource tracker (it lives as long as its parent)."""
+    lines = [(p, command_line(p)) for p in procs]
+    return [(p, line) for p, line in lines if line and "resource_tracker" not in line]
+
+
 def children() -> list[str]:
-    """Live child processes, less multiprocessing's resource tracker (it lives as long as we do)."""
-    procs = psutil.Process().children(recursive=True)
-    return [" ".join(p.cmdline()) for p in procs if "resource_tracker" not in " ".join(p.cmdline())]
+    """Live child processes of this one."""
+    return [line for _, line in _live(psutil.Process().children(recursive=True))]
 
 
 def claimed_frames(run_dir: Path) -> int:
@@ -80,7 +94,7 @@ def finish(proc: subprocess.Popen, timeout: float) -> str:
 
 
 def workers_of(proc: subprocess.Popen) -> list[psutil.Process]:
-    return [p for p in psutil.Process(proc.pid).children(recursive=True) if "resource_tracker" not in " ".join(p.cmdline())]
+    return [p for p, _ in _live(psutil.Process(proc.pid).children(recursive=True))]
 
 
 def shm_entries() -> set[str]:

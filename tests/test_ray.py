@@ -16,7 +16,7 @@ import psutil
 import pytest
 import torch
 
-from helpers import finish, launch, stderr_of, wait_for_claims, workers_of
+from helpers import command_line, finish, launch, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import make_replay_buffer
 from pipeline.config import ConfigError, compose
 
@@ -27,16 +27,16 @@ RAY = ["collector.backend=ray", "ray.num_cpus=2", "eval_every=100000"]
 
 def ray_processes(proc) -> list[psutil.Process]:
     """The run's Ray processes (GCS, raylet, agents, actors): all descend from the driver."""
-    return [p for p in workers_of(proc) if "ray" in " ".join(p.cmdline()).lower()]
+    return [p for p in workers_of(proc) if "ray" in command_line(p).lower()]
 
 
 def actors_of(proc) -> list[psutil.Process]:
-    return [p for p in ray_processes(proc) if " ".join(p.cmdline()).startswith("ray::FaultReportingCollector")]
+    return [p for p in ray_processes(proc) if command_line(p).startswith("ray::FaultReportingCollector")]
 
 
 def assert_all_gone(processes: list[psutil.Process], timeout: float) -> None:
     gone, alive = psutil.wait_procs(processes, timeout=timeout)
-    assert not alive, [" ".join(p.cmdline())[:80] for p in alive]
+    assert not alive, [command_line(p)[:80] for p in alive]
 
 
 def test_sac_trains_on_ray_and_survives_a_killed_actor(tmp_path):

@@ -24,7 +24,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
-from helpers import children, claimed_frames, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
+from helpers import children, claimed_frames, command_line, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state
 
@@ -318,7 +318,7 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
         assert any(checkpoints.glob(".tmp-*")) and complete_before, "no checkpoint write to interrupt"
         proc.wait(10)
         gone, alive = psutil.wait_procs(descendants, timeout=5)
-        assert len(descendants) >= 2 and not alive, [p.cmdline() for p in alive]
+        assert len(descendants) >= 2 and not alive, [command_line(p) for p in alive]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -386,7 +386,7 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
     try:
         if when == "start-up":  # the collector's spawned workers exist, none has reported ready
             deadline = time.monotonic() + 60
-            while not any("spawn_main" in " ".join(p.cmdline()) for p in workers_of(proc)) and time.monotonic() < deadline:
+            while not any("spawn_main" in command_line(p) for p in workers_of(proc)) and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
         else:
