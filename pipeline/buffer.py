@@ -46,7 +46,7 @@ class OwnedLock:
     def __enter__(self):
         deadline = time.monotonic() + self.timeout
         while not self._lock.acquire(timeout=0.2):
-            owner = self._owner.value
+            owner = self.holder
             if owner and not _alive(owner):
                 raise WriteLockLost(f"the replay buffer's write lock is held by pid {owner}, which is gone", owner)
             if owner != self.learner_pid and time.monotonic() > deadline:
