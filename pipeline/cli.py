@@ -66,12 +66,15 @@ def _main(argv: list[str]) -> int:
 
 def _train(overrides: list[str]) -> int:
     from collectors.envs import EnvError, inspect_env
-    from pipeline.train import train
+    from pipeline.train import strict_json, train
 
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), "")
     try:
         if resume:
             saved = Path(resume) / "config.yaml"
+            if not Path(resume).is_dir():
+                return _fail(f"resume: {resume!r} does not exist" if not Path(resume).exists()
+                             else f"resume: {resume!r} is not a run folder")
             if not saved.exists():
                 return _fail(f"resume: {resume!r} has no config.yaml")
             cfg = compose(overrides, base=saved)
@@ -81,10 +84,13 @@ def _train(overrides: list[str]) -> int:
         summary = train(cfg)
     except (ConfigError, EnvError) as err:
         return _fail(str(err))
-    print(json.dumps({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
+    print(strict_json({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
     print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
     if summary["error"]:
         print(f"offpolicy: error: {summary['error']}", file=sys.stderr)
+    elif summary["stopped_by"]:
+        print(f"offpolicy: stopped by {summary['stopped_by']} at {summary['frames']} frames and {summary['updates']} "
+              f"updates; continue with: offpolicy train resume={summary['run_dir']}", file=sys.stderr)
     return summary["exit_code"]
 
 
@@ -96,10 +102,10 @@ def _eval(args: list[str]) -> int:
     from pipeline.evaluate_run import evaluate_run
 
     try:
-        mean, std, n = evaluate_run(Path(ns.run_dir), ns.episodes)
+        mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes)
     except (ConfigError, FileNotFoundError) as err:
         return _fail(str(err))
-    print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f}")
+    print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f} (checkpoint {checkpoint})")
     return 0
 
 

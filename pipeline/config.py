@@ -285,7 +285,7 @@ def validate(c: TrainConfig) -> None:
     if c.collector.backend not in BACKENDS:
         raise ConfigError(f"collector.backend: {c.collector.backend!r} is not supported; accepted: {', '.join(BACKENDS)}")
     if c.collector.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise ConfigError("collector.backend: ray needs Ray, an optional extra: pip install 'offpolicy[ray]'")
+        raise ConfigError("collector.backend: ray needs Ray: pip install 'ray>=2.40,<3'")
     if c.ray.num_cpus < 0:
         raise ConfigError(f"ray.num_cpus: must be >= 0, got {c.ray.num_cpus}")
     if c.collector.frames_per_batch % c.collector.envs_per_worker:

@@ -7,24 +7,28 @@ from pathlib import Path
 
 from collectors.envs import inspect_env, make_env
 from pipeline.builder import make_learner, make_loss
-from pipeline.checkpoint import Checkpointer
+from pipeline.checkpoint import Checkpointer, UnsafeCheckpoint
 from pipeline.config import compose
 from pipeline.evaluation import evaluate
 
 
-def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, float, int]:
+def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, float, int, Path]:
+    """Mean and std of the return over ``episodes``, their count, and the checkpoint evaluated
+    (the newest that verifies; its buffer is not read)."""
     saved = run_dir / "config.yaml"
+    if not run_dir.exists():
+        raise FileNotFoundError(f"eval: {str(run_dir)!r} does not exist")
     if not saved.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
     # Eval acts on the CPU, wherever and however the run trained: no compilation, no CUDA graphs.
     cfg = compose(["device=cpu", "compile=false", "cuda_graphs=false"], base=saved)
     try:
-        _, state = Checkpointer(run_dir / "checkpoints").load_latest()
-    except FileNotFoundError as err:
+        checkpoint = Checkpointer(run_dir / "checkpoints").load_latest(with_buffer=False)
+    except (FileNotFoundError, UnsafeCheckpoint) as err:
         raise FileNotFoundError(f"eval: {err}") from None
     info = inspect_env(cfg.env)
     learner = make_learner(cfg, make_loss(cfg, info))
-    learner.load_state_dict(state["learner"])
+    learner.load_state_dict(checkpoint.state["learner"])
     actor = copy.deepcopy(learner.loss.actor_network).cpu()
     learner.load_actor(actor)
     env = make_env(cfg.env)
@@ -32,4 +36,4 @@ def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, flo
     n = episodes or cfg.eval_episodes
     mean, std = evaluate(actor, env, n, info.max_episode_steps or 1000)
     env.close()
-    return mean, std, n
+    return mean, std, n, checkpoint.path

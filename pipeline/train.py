@@ -39,7 +39,7 @@ from collectors.factory import ProcessWorkers, make_collector
 from collectors.supervisor import WorkerFailure, started
 from pipeline.buffer import BatchesAhead, WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
-from pipeline.checkpoint import Checkpointer, set_rng_state
+from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import policy_lag
@@ -65,6 +65,8 @@ class StopSignals:
 
     def __init__(self):
         self.code, self.armed, self._previous = 0, True, {}
+        self.name = ""  # the first signal's, for the line that says why the run stopped
+        self._deferring, self._pending = False, None
 
     def __enter__(self) -> "StopSignals":
         for signum in self.CODES:
@@ -81,8 +83,26 @@ class StopSignals:
             log.warning("%s: the run is stopping already; it ends after its final checkpoint", name)
             self.code = self.code or self.CODES[signum]
             return
-        self.armed, self.code = False, self.code or self.CODES[signum]
-        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(name)
+        self.armed, self.code, self.name = False, self.code or self.CODES[signum], name
+        stop = KeyboardInterrupt() if signum == signal.SIGINT else Terminated(name)
+        if self._deferring:
+            self._pending = stop
+            return
+        raise stop
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """A signal in this block is raised at its end: an update (optimizer step, target
+        update, counter) or a weight push is never cut midway, so a checkpoint written on a
+        signal holds a learner whose state and counters agree."""
+        self._deferring = True
+        try:
+            yield
+        finally:
+            self._deferring = False
+            if self._pending is not None:
+                pending, self._pending = self._pending, None
+                raise pending
 
     def check(self) -> None:
         """Raise for a signal whose exception the code it landed in swallowed (a ``KeyboardInterrupt``
@@ -129,7 +149,8 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 
 
 def train(cfg: TrainConfig) -> dict:
-    """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json."""
+    """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json
+    (where the file has ``null`` for a figure never measured, the dict has NaN)."""
     info = inspect_env(cfg.env)
     threads = torch.get_num_threads()
     try:
@@ -149,8 +170,12 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
     if cfg.resume:  # before the folder is touched: a resume that cannot start changes nothing
         try:
             resumed = Checkpointer(run_dir / "checkpoints").load_latest()
-        except FileNotFoundError as err:
+        except (FileNotFoundError, UnsafeCheckpoint) as err:
             raise ConfigError(f"resume: {err}") from None
+        saved = resumed.buffer["capacity"] if resumed.buffer else cfg.replay.capacity
+        if saved != cfg.replay.capacity:
+            raise ConfigError(f"replay.capacity: the run's buffer holds {saved} frames at most; resume keeps it "
+                              f"(got {cfg.replay.capacity})")
     with _claim(run_dir):
         if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
             raise ConfigError(
@@ -177,7 +202,7 @@ def _claim(run_dir: Path):
         yield
 
 
-def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path, dict] | None) -> dict:
+def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint | None) -> dict:
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
     _seed(cfg.seed)
 
@@ -192,7 +217,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
     progress = Progress()
     lost_on_resume = 0
     if resumed is not None:
-        progress = _restore(*resumed, learner, replay_buffer, policy)
+        progress = _restore(resumed, learner, replay_buffer, policy)
         if progress.frames >= cfg.total_frames:
             log.warning("the run is at %d frames, total_frames=%d: nothing left to collect (raise total_frames "
                         "to train on)", progress.frames, cfg.total_frames)
@@ -276,6 +301,12 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
     with StopSignals() as stop:
         workers = None  # started at the loop's top, and again there after a failure
         try:
+            # Updates a stopped run still owed for its last frames come first: the gate would
+            # hold the workers back until they are done, and no batch would come to do them.
+            for _ in range(limiter.updates_due(progress.frames, learner.updates)):
+                with stop.deferred():
+                    meter.add(learner.update(sample()))
+            gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap))
             while progress.frames < cfg.total_frames and not all_in():
                 try:
                     if workers is None:
@@ -291,12 +322,13 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
                         for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                             if learning_start is None:
                                 learning_start = (time.monotonic(), learner.updates)
-                            batch = workers.on_buffer(sample)
-                            meter.add(learner.update(batch))
-                            if learner.updates % cfg.publish_every == 0:
-                                pushed = time.perf_counter()
-                                workers.push(learner.publish(policy))
-                                push_ms.append(1000 * (time.perf_counter() - pushed))
+                            with stop.deferred():
+                                batch = workers.on_buffer(sample)
+                                meter.add(learner.update(batch))
+                                if learner.updates % cfg.publish_every == 0:
+                                    pushed = time.perf_counter()
+                                    workers.push(learner.publish(policy))
+                                    push_ms.append(1000 * (time.perf_counter() - pushed))
                             workers.check()
                         progress.updates = learner.updates
                         # One to two batches per worker ahead. A worker has at most one batch claimed and
@@ -412,14 +444,29 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: tuple[Path
             "worker_failures": failures,
             "dropped_non_finite": replay_buffer.dropped.value,
             "exit_code": exit_code,
+            "stopped_by": stop.name or None,
             "error": error,
             "run_dir": str(run_dir),
             "checkpoint": str(final),
         }
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        (run_dir / "summary.json").write_text(strict_json(summary, indent=2))
         logger.experiment.flush()
         logger.experiment.close()
     return summary
+
+
+def strict_json(data, **kwargs) -> str:
+    """JSON that strict parsers accept: a figure that was never measured (NaN) is ``null``."""
+    def finite(value):
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: finite(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [finite(v) for v in value]
+        return value
+
+    return json.dumps(finite(data), allow_nan=False, **kwargs)
 
 
 def _stop_for_restart(workers, num_workers: int, replay_buffer, gate: InsertGate, inserted_before: int,
@@ -494,17 +541,18 @@ def _checkpoint(checkpointer: Checkpointer, learner, replay_buffer, progress: Pr
     with replay_buffer.write_lock:
         frames = replay_buffer.frames_seen - inserted_before
         progress.last_checkpoint_frames = frames
-        # The loop's own count stays: frames inserted since its last batch still owe their updates.
-        saved = {**asdict(progress), "frames": frames}
+        # The loop's own frame count stays: frames inserted since its last batch still owe their
+        # updates. The update count is the learner's: a signal may land between two updates.
+        saved = {**asdict(progress), "frames": frames, "updates": learner.updates}
         return checkpointer.save(frames, {"learner": learner.state_dict(), "progress": saved}, replay_buffer)
 
 
-def _restore(path: Path, state: dict, learner, replay_buffer, policy) -> Progress:
+def _restore(checkpoint: Checkpoint, learner, replay_buffer, policy) -> Progress:
+    state = checkpoint.state
     learner.load_state_dict(state["learner"])
-    if (path / "buffer").exists():  # absent when the run stopped before its first batch
-        replay_buffer.loads(path / "buffer")
+    restore_buffer(checkpoint, replay_buffer)  # no rows when the run stopped before its first batch
     set_rng_state(state["rng"])
     learner.publish(policy)
     progress = Progress(**state["progress"])
-    log.info("resumed from %s at %d frames, %d updates", path, progress.frames, progress.updates)
+    log.info("resumed from %s at %d frames, %d updates", checkpoint.path, progress.frames, learner.updates)
     return progress

@@ -111,7 +111,7 @@ def test_training_with_cuda_graphs_and_its_evaluation(tmp_path):
     summary = run(tmp_path, "device=cuda", "compile=true", "cuda_graphs=true", "total_frames=1200", "eval_every=600")
     assert summary["exit_code"] == 0 and summary["updates"] >= 700 and summary["policy_version"] >= 7, summary
     assert not children()
-    mean, _, episodes = evaluate_run(Path(summary["run_dir"]), 1)  # on the CPU, without graphs
+    mean, _, episodes, _ = evaluate_run(Path(summary["run_dir"]), 1)  # on the CPU, without graphs
     assert episodes == 1 and mean == mean
 
 

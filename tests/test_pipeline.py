@@ -141,7 +141,7 @@ def test_resume_skips_a_damaged_checkpoint_and_a_failed_resume_changes_nothing(t
     state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])  # a disk error, a copy cut short
     assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
     assert main(["train", f"resume={run_dir}", "total_frames=1600"]) == 0
-    assert f"checkpoint {latest} does not load" in caplog.text
+    assert f"checkpoint {latest} is damaged (state.pt has" in caplog.text
     assert json.loads((run_dir / "summary.json").read_text())["frames"] >= 1600
     # No checkpoint left that loads: one line, and the run folder as it was.
     for path in Checkpointer(run_dir / "checkpoints").complete():
@@ -150,7 +150,7 @@ def test_resume_skips_a_damaged_checkpoint_and_a_failed_resume_changes_nothing(t
     capsys.readouterr()
     assert main(["train", f"resume={run_dir}", "total_frames=5000"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "resume: no complete checkpoint that loads" in err, err
+    assert len(err.splitlines()) == 1 and "resume: no checkpoint under" in err and "verifies" in err, err
     assert (run_dir / "config.yaml").read_text() == config and sorted((run_dir / "buffer").rglob("*")) == buffer
 
 
