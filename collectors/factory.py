@@ -61,6 +61,17 @@ def make_collector(
     return collector
 
 
+#: CPU seconds one worker takes to start (spawn, imports, env and policy built), and the wall
+#: seconds of the first one, which nothing runs beside (docs/reliability.md, "Worker start-up").
+START_CPU_S, FIRST_START_S = 9.2, 8.0
+
+
+def startup_estimate_s(workers: int, cores: int) -> float:
+    """Seconds ``workers`` spawned workers take to report ready on ``cores`` cores: they start
+    together, so past one per core they share the cores' time."""
+    return max(FIRST_START_S, START_CPU_S * workers / max(1, cores))
+
+
 def shutdown_collector(collector, timeout: float = 10.0) -> None:
     """Stop the workers, then the weight-sync schemes.
 

@@ -85,7 +85,10 @@ def _train(overrides: list[str]) -> int:
     except (ConfigError, EnvError) as err:
         return _fail(str(err))
     print(strict_json({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
-    print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
+    if summary["run_dir"] is None:
+        print("no run folder kept: the run failed before it collected a frame")
+    else:
+        print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
     if summary["error"]:
         print(f"offpolicy: error: {summary['error']}", file=sys.stderr)
     elif summary["stopped_by"]:

@@ -19,6 +19,7 @@ import fcntl
 import json
 import logging
 import math
+import os
 import random
 import shutil
 import signal
@@ -35,7 +36,7 @@ from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
 from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
-from collectors.factory import ProcessWorkers, make_collector
+from collectors.factory import START_CPU_S, ProcessWorkers, make_collector, startup_estimate_s
 from collectors.supervisor import WorkerFailure, started
 from pipeline.buffer import BatchesAhead, WriteLockLost, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
@@ -152,6 +153,8 @@ def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json
     (where the file has ``null`` for a figure never measured, the dict has NaN)."""
     info = inspect_env(cfg.env)
+    if cfg.collector.backend != "ray":
+        _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
     threads = torch.get_num_threads()
     try:
         if cfg.collector.backend != "ray":
@@ -162,6 +165,19 @@ def train(cfg: TrainConfig) -> dict:
             return _train(cfg, info)
     finally:
         torch.set_num_threads(threads)  # the learner's (and TorchRL's) changes end with the run
+
+
+def _check_startup(workers: int, timeout: float) -> None:
+    """Workers that could not all start within ``timeout`` would only time out and restart:
+    refused before any starts."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    needed = startup_estimate_s(workers, cores)
+    if needed > timeout:
+        raise ConfigError(
+            f"collector.workers: {workers} workers take about {needed:.0f} s to start on {cores} cores, past "
+            f"collector.batch_timeout_s={timeout:g}; use at most {int(timeout * cores / START_CPU_S)} workers "
+            "(or collector.envs_per_worker for more envs), or raise collector.batch_timeout_s"
+        )
 
 
 def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
@@ -176,13 +192,19 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         if saved != cfg.replay.capacity:
             raise ConfigError(f"replay.capacity: the run's buffer holds {saved} frames at most; resume keeps it "
                               f"(got {cfg.replay.capacity})")
+    created = not run_dir.exists()
     with _claim(run_dir):
         if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
             raise ConfigError(
                 f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
                 "or give a new run_dir"
             )
-        return _session(cfg, info, run_dir, resumed)
+        summary = _session(cfg, info, run_dir, resumed)
+    if created and summary["exit_code"] and not summary["stopped_by"] and not summary["frames"]:
+        # It failed before its first frame: a folder with nothing to resume or evaluate is not kept.
+        shutil.rmtree(run_dir, ignore_errors=True)
+        summary["run_dir"] = summary["checkpoint"] = None
+    return summary
 
 
 @contextlib.contextmanager

@@ -51,6 +51,7 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("cuda_graphs=true compile=true device=cpu", "cuda_graphs"),
         ("device=cuda:x", "device"),
         ("device=cuda:99", "device"),  # with CUDA or without
+        ("collector.workers=100", "collector.workers"),  # more than can start within batch_timeout_s
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
