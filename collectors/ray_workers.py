@@ -137,7 +137,7 @@ class RayWorkers:
         for worker, actor in enumerate(self.actors):
             ref = actor.set_seed.remote(seed)
             if not ray.wait([ref], timeout=self.batch_timeout)[0]:
-                raise WorkerFailure(worker, f"did not start within {self.batch_timeout:g} s")
+                raise WorkerFailure(worker, f"did not start within {self.batch_timeout:g} s", startup=True)
             seed = self._fetch(worker, ref)
 
     def batches(self):

@@ -21,10 +21,10 @@ from collectors.guard import FATAL, described, read_faults
 
 class WorkerFailure(RuntimeError):
     """A worker died, hung, or reported a fault (``worker`` −1: all of them hung). ``fault`` is its
-    report, when it wrote one."""
+    report, when it wrote one; ``startup``: it happened before the workers were all up."""
 
-    def __init__(self, worker: int, reason: str, fault: dict | None = None):
-        self.worker, self.reason, self.fault = worker, reason, fault
+    def __init__(self, worker: int, reason: str, fault: dict | None = None, startup: bool = False):
+        self.worker, self.reason, self.fault, self.startup = worker, reason, fault, startup
         self.detected_at = time.time()
         detail = f": {fault['type']}: {fault['message']}" if fault else ""
         super().__init__(f"{reason if worker < 0 else f'worker {worker} {reason}'}{detail}")
@@ -33,7 +33,7 @@ class WorkerFailure(RuntimeError):
         """What summary.json keeps of it: who, how, and when it was seen."""
         fault = self.fault or {}
         return {"worker": self.worker, "reason": self.reason, "type": fault.get("type"),
-                "message": fault.get("message"), "detected_at": self.detected_at}
+                "message": fault.get("message"), "startup": self.startup, "detected_at": self.detected_at}
 
     @property
     def fatal(self) -> bool:
@@ -152,10 +152,10 @@ def started(make, timeout: float):
         for proc in spawned:
             proc.join(timeout=5)
         if _NoBatch.fired:
-            raise WorkerFailure(-1, f"the workers did not start within {timeout:g} s") from None
+            raise WorkerFailure(-1, f"the workers did not start within {timeout:g} s", startup=True) from None
         if not isinstance(err, Exception):  # Ctrl-C, SIGTERM
             raise
-        raise WorkerFailure(-1, f"the workers failed to start ({described(err)})") from err
+        raise WorkerFailure(-1, f"the workers failed to start ({described(err)})", startup=True) from err
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)

@@ -249,6 +249,66 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
                             together, rate / together)
 
 
+def bench_startup(env_id: str, workers: int) -> dict:
+    """Seconds until ``workers`` spawned workers report ready (the collector's constructor), the
+    number ``collector.workers`` is checked against before a run starts."""
+    from functools import partial
+
+    from collectors.envs import CollectionShape
+    from collectors.factory import make_collector, shutdown_collector
+    from collectors.supervisor import started
+    from pipeline.buffer import make_replay_buffer
+    from pipeline.builder import make_learner, make_loss, make_worker_policy
+    from pipeline.config import compose
+
+    cfg = compose([f"env={env_id}", "device=cpu"])
+    info = inspect_env(env_id)
+    policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        replay_buffer = make_replay_buffer(10_000, 256, tmp / "buffer")
+        (tmp / "faults").mkdir()
+        shape = CollectionShape(workers, 1, 200, False, init_random_frames=0, seed=0)
+        start = time.perf_counter()
+        collector = started(partial(make_collector, env_id, policy, replay_buffer, shape, fault_dir=tmp / "faults"), 900)
+        seconds = time.perf_counter() - start
+        shutdown_collector(collector)
+    settle()
+    return {"env": env_id, "workers": workers, "startup_s": seconds}
+
+
+def bench_checkpoint(env_id: str, frames: int) -> dict:
+    """Seconds to write, verify and restore a checkpoint whose buffer holds ``frames`` frames of
+    ``env_id`` (a random rollout's frames, repeated), and its size."""
+    from collectors.envs import make_env
+    from pipeline.buffer import make_replay_buffer
+    from pipeline.checkpoint import Checkpointer, restore_buffer
+
+    env = make_env(env_id)
+    rollout = env.rollout(1000, break_when_any_done=False)
+    env.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        replay_buffer = make_replay_buffer(frames, 256, tmp / "buffer")
+        while len(replay_buffer) < frames:
+            replay_buffer.extend(rollout[: frames - len(replay_buffer)])
+        state = {"learner": {"w": torch.zeros(300_000)}, "progress": {}}  # a 256x256 SAC's size
+        checkpointer = Checkpointer(tmp / "checkpoints")
+        start = time.perf_counter()
+        path = checkpointer.save(frames, state, replay_buffer)
+        written = time.perf_counter() - start
+        size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+        start = time.perf_counter()
+        checkpoint = checkpointer.load_latest()
+        verified = time.perf_counter() - start
+        restored = make_replay_buffer(frames, 256, tmp / "restored")
+        start = time.perf_counter()
+        restore_buffer(checkpoint, restored)
+        restore = time.perf_counter() - start
+    return {"env": env_id, "frames": frames, "bytes": size, "write_s": written, "verify_s": verified,
+            "restore_s": restore}
+
+
 def settle(seconds: float = 2.0) -> None:
     """Wait for exited workers to be reaped, then idle: a learner measured right after a
     collection ran at 82 updates/s, and at 122 after 5 s more (the workers' teardown)."""
@@ -485,7 +545,7 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 
 
 #: What ``--parts`` takes.
-PARTS = {"simulator", "collection", "learner", "end_to_end", "ray"}
+PARTS = {"simulator", "collection", "learner", "end_to_end", "ray", "startup", "checkpoint"}
 
 
 def _e2e_frames(text: str) -> int:
@@ -509,7 +569,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
-                        help="comma-separated; also ray (the Ray backend, needs .[ray])")
+                        help="comma-separated; also ray (the Ray backend, needs .[ray]), startup (workers' "
+                             "start-up time), checkpoint (a checkpoint's write, verify and restore time)")
+    parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
+                        help="frames in the checkpoint part's buffer")
     parser.add_argument("--repeats", type=positive_int, default=1,
                         help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
     parser.add_argument("--e2e-frames", type=_e2e_frames, default=None,
@@ -610,6 +673,15 @@ def main(argv: list[str]) -> int:
             f"(fetch + extend {b['local_fetch_extend_ms_per_batch']:.1f} ms per batch, sample {b['local_sample_ms']:.2f} ms), "
             f"Ray-hosted buffer {b['hosted_ms_per_update']:.2f} ms"
         )
+    if "startup" in parts:
+        report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
+        sections.append(f"Worker start-up ({args.env}, {os.cpu_count()} cores), seconds until every worker reports ready: "
+                        + ", ".join(f"{r['workers']} workers {r['startup_s']:.1f} s" for r in runs))
+    if "checkpoint" in parts:
+        report["checkpoint"] = c = bench_checkpoint(args.env, args.checkpoint_frames)
+        sections.append(f"Checkpoint of {c['frames']:,} {args.env} frames ({c['bytes'] / 2**20:.0f} MiB): written and "
+                        f"hashed in {c['write_s']:.2f} s, verified (sha256 of every file) in {c['verify_s']:.2f} s, "
+                        f"buffer restored in {c['restore_s']:.2f} s")
     text = "\n\n".join(sections)
     print(text)
     if args.md:

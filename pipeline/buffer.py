@@ -139,8 +139,8 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
     a sample of 256 took 0.29 ms here, 0.15 ms through the views. A sampler's index (one 1-D
     tensor) is gathered key by key with ``index_select`` into a TensorDict built without
     TensorDict's checks: 14 HalfCheetah keys from 100k frames, 197 → 82 µs a read against
-    TensorDict indexing of the views. The views are rebuilt when the storage is replaced (first write,
-    ``loads``) and never pickled to the workers.
+    TensorDict indexing of the views. The views are rebuilt when the storage is replaced (its
+    first write) and never pickled to the workers.
     """
 
     _views: tuple[TensorDictBase, TensorDictBase, tuple] | None = None  # (the storage, its views, their tree)
@@ -158,10 +158,6 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
             return _gather(self._views[2], index, length)
         views = self._views[1]
         return (views if length is None else views[:length])[index]
-
-    def loads(self, path):
-        self._views = None
-        super().loads(path)
 
     def __getstate__(self):
         state = super().__getstate__()
@@ -199,7 +195,7 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
     means a hung worker.
 
     The scratch folder is the live storage of this process's run and starts empty; what
-    persists is the copy in each checkpoint, which ``loads`` brings back on resume.
+    persists is the copy in each checkpoint, which ``restore_buffer`` brings back on resume.
     """
     shutil.rmtree(scratch_dir, ignore_errors=True)
     scratch_dir.mkdir(parents=True)

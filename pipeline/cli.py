@@ -86,7 +86,7 @@ def _train(overrides: list[str]) -> int:
         return _fail(str(err))
     print(strict_json({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
     if summary["run_dir"] is None:
-        print("no run folder kept: the run failed before it collected a frame")
+        print("no run folder kept: the workers never started")
     else:
         print(f"logs: {summary['run_dir']}/tb  checkpoint: {summary['checkpoint']}  summary: {summary['run_dir']}/summary.json")
     if summary["error"]:

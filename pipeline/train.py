@@ -200,8 +200,9 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                 "or give a new run_dir"
             )
         summary = _session(cfg, info, run_dir, resumed)
-    if created and summary["exit_code"] and not summary["stopped_by"] and not summary["frames"]:
-        # It failed before its first frame: a folder with nothing to resume or evaluate is not kept.
+    failures = summary["worker_failures"]
+    if created and summary["exit_code"] and failures and all(f["startup"] for f in failures) and not summary["frames"]:
+        # Its workers never started: a folder with nothing to resume or evaluate is not kept.
         shutil.rmtree(run_dir, ignore_errors=True)
         summary["run_dir"] = summary["checkpoint"] = None
     return summary

@@ -18,6 +18,7 @@ import torch
 
 from helpers import command_line, finish, launch, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import make_replay_buffer
+from pipeline.checkpoint import restore_buffer, verified
 from pipeline.config import ConfigError, compose
 
 pytest.importorskip("ray")
@@ -59,7 +60,7 @@ def test_sac_trains_on_ray_and_survives_a_killed_actor(tmp_path):
     assert summary["updates"] >= 2400 - 400 - 2 * 2 * 200, summary
     assert summary["worker_restarts"] == 1 and "died" in summary["worker_failures"][0]["reason"], stderr[-2000:]
     rb = make_replay_buffer(1_000_000, 256, tmp_path / "scan")
-    rb.loads(Path(summary["checkpoint"]) / "buffer")
+    restore_buffer(verified(Path(summary["checkpoint"])), rb)
     versions = rb.storage[: len(rb)].get("policy_version")
     # An actor applies new weights between two 200-frame batches: 4 publications apart here.
     assert len(torch.unique(versions)) > 5 and versions.max() > summary["policy_version"] / 2, torch.unique(versions)
@@ -151,7 +152,7 @@ def test_ray_backend_without_ray_says_how_to_install_it(monkeypatch):
 
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else find_spec(name, *a))
-    with pytest.raises(ConfigError, match=r"pip install 'offpolicy\[ray\]'"):
+    with pytest.raises(ConfigError, match=r"pip install 'ray>=2.40,<3'"):
         compose(["collector.backend=ray"])
 
 

@@ -26,7 +26,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
 from helpers import children, claimed_frames, command_line, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
 from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
-from pipeline.checkpoint import Checkpointer, load_state
+from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verified
 
 #: Faults, not learning, are under test: a quarter of the updates, weights pushed every 25.
 LIGHT = ["utd_ratio=0.25", "publish_every=25"]
@@ -85,7 +85,7 @@ def test_non_finite_drop_mode_drops_and_counts_and_the_buffer_stays_finite(tmp_p
     assert summary["exit_code"] == 0 and summary["worker_restarts"] == 0
     assert summary["dropped_non_finite"] >= 1600 // 50 - 2 * 2, summary  # all but those in flight at the stop
     rb = make_replay_buffer(1_000_000, 256, tmp_path / "scan")  # the run's capacity
-    rb.loads(Path(summary["checkpoint"]) / "buffer")
+    restore_buffer(verified(Path(summary["checkpoint"])), rb)
     data = rb.storage[: len(rb)]
     assert len(rb) == summary["buffer_size"] > 0
     for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
