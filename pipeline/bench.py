@@ -249,6 +249,32 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
                             together, rate / together)
 
 
+#: A CPU-bound process that never sleeps: a second experiment or a notebook on the same machine.
+BUSY_LOOP = "while True: pass"
+
+
+def bench_under_load(busy: int, frames: int, overrides: tuple[str, ...] = ()) -> dict:
+    """The default job (``offpolicy train`` with only ``total_frames`` and a run folder set),
+    run as a user runs it, beside ``busy`` CPU-bound processes; its summary's rates."""
+    import subprocess
+    import sys
+
+    loops = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy)]
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            run_dir = Path(tmp) / "run"
+            subprocess.run([sys.executable, "-m", "pipeline", "train", f"total_frames={frames}", f"run_dir={run_dir}",
+                            "logger.progress=false", *overrides], check=True, capture_output=True, timeout=3600)
+            summary = json.loads((run_dir / "summary.json").read_text())
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
+    settle()
+    keys = ("updates_per_s", "updates_per_s_learning", "updates_per_s_steady", "env_frames_per_s", "learner_threads")
+    return {"busy": busy, "frames": frames, "overrides": list(overrides), **{k: summary[k] for k in keys}}
+
+
 def bench_startup(env_id: str, workers: int) -> dict:
     """Seconds until ``workers`` spawned workers report ready (the collector's constructor), the
     number ``collector.workers`` is checked against before a run starts."""
@@ -545,7 +571,7 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 
 
 #: What ``--parts`` takes.
-PARTS = {"simulator", "collection", "learner", "end_to_end", "ray", "startup", "checkpoint"}
+PARTS = {"simulator", "collection", "learner", "end_to_end", "ray", "startup", "checkpoint", "under-load"}
 
 
 def _e2e_frames(text: str) -> int:
@@ -573,6 +599,10 @@ def main(argv: list[str]) -> int:
                              "start-up time), checkpoint (a checkpoint's write, verify and restore time)")
     parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
                         help="frames in the checkpoint part's buffer")
+    parser.add_argument("--busy", type=_sizes, default=[1, 3],
+                        help="the under-load part: how many busy processes beside the default job, each count a run")
+    parser.add_argument("--under-load-frames", type=positive_int, default=12_000,
+                        help="frames of each run of the under-load part (the default job's)")
     parser.add_argument("--repeats", type=positive_int, default=1,
                         help="rounds of the end-to-end runs, interleaved; each set-up reports its run of median steady rate")
     parser.add_argument("--e2e-frames", type=_e2e_frames, default=None,
@@ -673,6 +703,15 @@ def main(argv: list[str]) -> int:
             f"(fetch + extend {b['local_fetch_extend_ms_per_batch']:.1f} ms per batch, sample {b['local_sample_ms']:.2f} ms), "
             f"Ray-hosted buffer {b['hosted_ms_per_update']:.2f} ms"
         )
+    if "under-load" in parts:
+        alone = bench_under_load(0, args.under_load_frames)
+        loaded = [bench_under_load(n, args.under_load_frames) for n in args.busy]
+        report["under_load"] = [alone, *loaded]
+        sections.append(f"Under load (the default job, {args.under_load_frames} frames; steady updates/s): alone "
+                        f"{alone['updates_per_s_steady']:.1f}; " + "; ".join(
+                            f"beside {r['busy']} busy {'process' if r['busy'] == 1 else 'processes'} "
+                            f"{r['updates_per_s_steady']:.1f} ({r['updates_per_s_steady'] / alone['updates_per_s_steady']:.0%})"
+                            for r in loaded))
     if "startup" in parts:
         report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
         sections.append(f"Worker start-up ({args.env}, {os.cpu_count()} cores), seconds until every worker reports ready: "
