@@ -271,7 +271,8 @@ def bench_under_load(busy: int, frames: int, overrides: tuple[str, ...] = ()) ->
             loop.kill()
             loop.wait()
     settle()
-    keys = ("updates_per_s", "updates_per_s_learning", "updates_per_s_steady", "env_frames_per_s", "learner_threads")
+    keys = ("updates_per_s", "updates_per_s_learning", "updates_per_s_steady", "env_frames_per_s", "learner_threads",
+            "learner_threads_used")
     return {"busy": busy, "frames": frames, "overrides": list(overrides), **{k: summary[k] for k in keys}}
 
 

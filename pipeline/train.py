@@ -45,6 +45,7 @@ from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import policy_lag
 from pipeline.rate_limiter import InsertGate, SamplesPerInsert
+from pipeline.threads import ThreadTuner
 
 log = logging.getLogger("offpolicy")
 
@@ -262,6 +263,10 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
     fault_dir.mkdir()
 
     threads = cfg.threads or torch.get_num_threads()
+    # threads=0 adapts between 1 and the process's count; a compiled or GPU learner keeps its own.
+    adaptive = not cfg.threads and not cfg.compile and learner.device.type == "cpu" and threads > 1
+    tuner = ThreadTuner([threads, 1] if adaptive else [threads])
+    log.info("learner threads: %s", f"measured, 1 to {threads} (threads=N fixes it)" if adaptive else threads)
 
     def start_workers():
         """TorchRL's collector leaves the learner cores − workers threads when it starts, as if
@@ -290,7 +295,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
             )
             workers = ProcessWorkers(processes, fault_dir, cfg.collector.batch_timeout_s, finished=finished,
                                      write_lock=replay_buffer.write_lock)
-        torch.set_num_threads(threads)
+        tuner.apply()
         return workers
 
     inserted_before = replay_buffer.frames_seen - progress.frames
@@ -328,7 +333,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
             # hold the workers back until they are done, and no batch would come to do them.
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                 with stop.deferred():
-                    meter.add(learner.update(sample()))
+                    meter.add(tuner.run(learner.update, sample()))
             gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap))
             while progress.frames < cfg.total_frames and not all_in():
                 try:
@@ -347,7 +352,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
                                 learning_start = (time.monotonic(), learner.updates)
                             with stop.deferred():
                                 batch = workers.on_buffer(sample)
-                                meter.add(learner.update(batch))
+                                meter.add(tuner.run(learner.update, batch))
                                 if learner.updates % cfg.publish_every == 0:
                                     pushed = time.perf_counter()
                                     workers.push(learner.publish(policy))
@@ -427,7 +432,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
         progress.frames = replay_buffer.frames_seen - inserted_before
         if exit_code == 0 and not stop.code:  # frames the loop never saw yielded still owe updates
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                meter.add(learner.update(sample()))
+                meter.add(tuner.run(learner.update, sample()))
             progress.updates = learner.updates
         progress.wall_time_s = wall_before + time.monotonic() - start
         if exit_code == 0 and not stop.code and progress.last_eval_frames != progress.frames:
@@ -452,6 +457,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
             "frames": progress.frames,
             "updates": learner.updates,
             "learner_threads": threads,
+            "learner_threads_used": {str(count): n for count, n in sorted(tuner.used.items())},
             "wall_time_s": progress.wall_time_s,
             **rates,
             **_steady_rates(marks),

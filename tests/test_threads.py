@@ -1,0 +1,59 @@
+"""The learner's thread count follows the update times: fewer threads when they are faster (a
+busy machine), back to more when the machine is quiet again; a fixed count never moves."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import torch
+
+from pipeline.threads import ThreadTuner
+
+
+@pytest.fixture(autouse=True)
+def keep_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def _update(slow_at: dict[int, float]):
+    """An update whose wall time depends on the thread count it runs at."""
+    def update(batch):
+        time.sleep(slow_at[torch.get_num_threads()])
+        return batch
+    return update
+
+
+def _run(tuner: ThreadTuner, update, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        assert tuner.run(update, 7) == 7
+
+
+def test_the_faster_count_is_kept_and_measured_again_later():
+    tuner = ThreadTuner([2, 1], probe_s=0.05, period_s=0.3, warmup=2)
+    tuner.apply()
+    busy = _update({2: 0.006, 1: 0.001})  # the extra thread spins while the cores are taken
+    _run(tuner, busy, 0.5)
+    assert tuner.current == 1 == torch.get_num_threads()
+    quiet = _update({2: 0.001, 1: 0.006})
+    _run(tuner, quiet, 1.0)  # past the next probe
+    assert tuner.current == 2 == torch.get_num_threads()
+    assert tuner.used[1] > 0 and tuner.used[2] > 0
+
+
+def test_a_fixed_count_never_changes():
+    tuner = ThreadTuner([1], probe_s=0.01, period_s=0.0, warmup=0)
+    tuner.apply()
+    _run(tuner, _update({1: 0.001, 2: 0.0}), 0.2)
+    assert tuner.current == 1 == torch.get_num_threads() and set(tuner.used) == {1}
+
+
+def test_a_count_set_elsewhere_is_put_back_before_the_next_update():
+    """TorchRL's collector sets the count when it starts workers."""
+    tuner = ThreadTuner([1], warmup=0)
+    torch.set_num_threads(2)
+    tuner.run(_update({1: 0.0, 2: 0.0}), None)
+    assert torch.get_num_threads() == 1
