@@ -38,6 +38,11 @@ class ThreadTuner:
         self._window = [0.0, 0]  # seconds and updates of the count being timed
         self._next_probe = 0.0
 
+    @property
+    def probing(self) -> bool:
+        """Whether the counts are being timed now (the current one may be a candidate's)."""
+        return bool(self._queue)
+
     def apply(self) -> None:
         torch.set_num_threads(self.current)
 

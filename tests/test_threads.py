@@ -26,9 +26,9 @@ def _update(slow_at: dict[int, float]):
     return update
 
 
-def _run(tuner: ThreadTuner, update, seconds: float) -> None:
+def _run(tuner: ThreadTuner, update, seconds: float, until=lambda: False) -> None:
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not until():
         assert tuner.run(update, 7) == 7
 
 
@@ -36,10 +36,12 @@ def test_the_faster_count_is_kept_and_measured_again_later():
     tuner = ThreadTuner([2, 1], probe_s=0.05, period_s=0.3, warmup=2)
     tuner.apply()
     busy = _update({2: 0.006, 1: 0.001})  # the extra thread spins while the cores are taken
-    _run(tuner, busy, 0.5)
+    _run(tuner, busy, 5.0, until=lambda: tuner.used[1] > 0 and not tuner.probing)
+    assert tuner.current == 1 == torch.get_num_threads()
+    _run(tuner, busy, 0.1)  # kept between probes
     assert tuner.current == 1 == torch.get_num_threads()
     quiet = _update({2: 0.001, 1: 0.006})
-    _run(tuner, quiet, 1.0)  # past the next probe
+    _run(tuner, quiet, 5.0, until=lambda: tuner.current == 2 and not tuner.probing)  # at the next probe
     assert tuner.current == 2 == torch.get_num_threads()
     assert tuner.used[1] > 0 and tuner.used[2] > 0
 
