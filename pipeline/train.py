@@ -83,7 +83,7 @@ class StopSignals:
         name = signal.Signals(signum).name
         if not self.armed:
             log.warning("%s: the run is stopping already; it ends after its final checkpoint", name)
-            self.code = self.code or self.CODES[signum]
+            self.code, self.name = self.code or self.CODES[signum], self.name or name
             return
         self.armed, self.code, self.name = False, self.code or self.CODES[signum], name
         stop = KeyboardInterrupt() if signum == signal.SIGINT else Terminated(name)
