@@ -10,8 +10,8 @@ defaults:
 
 env: Pendulum-v1          # any gymnasium id with a Box action space
 seed: 0
-total_frames: 12000       # the seed's MuJoCo runs use 1e6
-init_random_frames: 1000  # the seed's table says 1e4 for MuJoCo; Pendulum learns from 1e3
+total_frames: 12000       # the papers' MuJoCo runs use 1e6
+init_random_frames: 1000  # the papers use 1e4 for MuJoCo; Pendulum learns from 1e3
 utd_ratio: 1.0            # seed: one update per environment step
 publish_every: 100
 eval_every: 3000

@@ -15,7 +15,7 @@ envs:
     references: "TD3 paper (Fujimoto 2018): 1000 at 15k-25k frames"
     overrides: []
     algo_overrides:
-      # The TD3 paper's learning rate (also Stable-Baselines3's TD3 default). With the seed's 3e-4,
+      # The TD3 paper's learning rate (also Stable-Baselines3's TD3 default). With the recommended 3e-4,
       # TD3 reached 497 ± 359 at 25k (183, 1000, 309), and TorchRL's own TD3Loss 248 on seed 0.
       td3: [algo.lr=1e-3]
       # The same rate, as the TD3 paper's own DDPG ("our DDPG") takes it. With 3e-4, DDPG reached
@@ -27,8 +27,8 @@ envs:
     targets: {sac: 5000, td3: 5000, ddpg: null}  # null: report only
     references: "TD3 paper: 5514 at 100k; SAC v2 paper ~11250 at 1M; CleanRL 9635 at 1M (v4)"
     overrides:
-      - init_random_frames=10000  # the seed's table, and both papers' MuJoCo setup: 1e4 uniform warm-up frames
+      - init_random_frames=10000  # both papers' MuJoCo setup: 1e4 uniform warm-up frames
     algo_overrides:
-      # The TD3 paper's learning rate, as on InvertedPendulum. With the seed's 3e-4, TD3 ended at
+      # The TD3 paper's learning rate, as on InvertedPendulum. With the recommended 3e-4, TD3 ended at
       # 4663 ± 584 (4830, 5280, 3879); with 1e-3 at 5663 ± 855 (4688, 5529, 6773), same seeds.
       td3: [algo.lr=1e-3]

@@ -1,4 +1,4 @@
-"""Network builders: the actors and critics of the seed's architecture table.
+"""Network builders: the actors and critics of the SAC and TD3 papers.
 
 Every builder returns a TorchRL ``TensorDictModule`` reading and writing the standard keys, so the
 modules plug into our losses and into ``torchrl.objectives`` alike.
@@ -14,7 +14,7 @@ from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal, ValueOpe
 
 
 def mlp(in_features: int, out_features: int, width: int = 256, depth: int = 2) -> nn.Module:
-    """``depth`` hidden layers of ``width`` ReLU units (the seed's 256 × 2)."""
+    """``depth`` hidden layers of ``width`` ReLU units (the papers' 256 × 2)."""
     return MLP(
         in_features=in_features,
         out_features=out_features,
@@ -36,7 +36,7 @@ def make_tanh_normal_actor(
 
     The network outputs (μ, log σ); ``NormalParamExtractor`` maps log σ to a positive scale.
     ``rsample_and_log_prob`` on the distribution scores the pre-tanh u, so log π stays exact when
-    tanh saturates (the Jacobian correction of the seed's Reparameterization section).
+    tanh saturates (the Jacobian correction of Haarnoja et al. 2018, appendix C).
     """
     act_dim = _action_dim(action_spec)
     net = nn.Sequential(
@@ -77,7 +77,7 @@ def make_deterministic_actor(
 
 
 class StateAction(nn.Module):
-    """Q(s, a) with (s, a) concatenated, as in the seed's table."""
+    """Q(s, a) with (s, a) concatenated, as in the papers."""
 
     def __init__(self, net: nn.Module):
         super().__init__()

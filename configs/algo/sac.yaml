@@ -1,4 +1,4 @@
-# SAC v2 (Haarnoja et al. 2019): twin critics, learned temperature. The seed's hyperparameter table.
+# SAC v2 (Haarnoja et al. 2019): twin critics, learned temperature. The recommended hyperparameters (Haarnoja et al. 2019, table 1).
 name: sac
 lr: 3.0e-4
 gamma: 0.99
