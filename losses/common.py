@@ -1,4 +1,10 @@
-"""What the actor-critic losses share: batch checks, the batched critic ensemble, the TD target."""
+"""What our actor-critic losses share: the matmul path for MLP networks and its TD0 target.
+
+Our SACLoss, TD3Loss and DDPGLoss are TorchRL's classes, with TorchRL's constructor, keys, value
+estimators, reductions and state_dict names. When the networks are MLPs and the settings are ones
+the matmul path computes exactly (``FastPath.takes_fast_path``), ``forward`` runs on plain matmuls;
+otherwise it is TorchRL's own ``forward``. Both give the same terms, draw for draw.
+"""
 
 from __future__ import annotations
 
@@ -6,39 +12,16 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from tensordict.utils import unravel_key
 from torch import Tensor, nn
-from torch.func import functional_call
-from torchrl.data import Bounded
 from torchrl.modules import MLP
-from torchrl.objectives import LossModule
+from torchrl.objectives.value import TD0Estimator
 
 from losses.networks import StateAction
-
-#: The transition keys every loss of the family reads (DESIGN.md's plug-in contract).
-TRANSITION_KEYS = (
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "terminated"),
-)
 
 
 class BatchError(ValueError):
     """A batch that the loss cannot read: a missing key or a size that does not fit the networks."""
-
-
-def find_action_spec(actor_network: TensorDictModule, action_spec: Bounded | None) -> Bounded:
-    """The action bounds: given explicitly, or carried by the actor (TorchRL actors hold a spec)."""
-    spec = action_spec if action_spec is not None else getattr(actor_network, "spec", None)
-    if spec is not None and "action" in getattr(spec, "keys", lambda: ())():
-        spec = spec["action"]
-    if not isinstance(spec, Bounded):
-        raise TypeError(
-            "the loss needs the action bounds: pass action_spec=Bounded(...) or an actor with a "
-            f"Bounded spec (got {type(spec).__name__})"
-        )
-    return spec
 
 
 #: Parameter-free layers that are not elementwise: a leading critic dim would change what they do.
@@ -84,18 +67,15 @@ class LinearChain:
         takes one)."""
         if type(module) is StateAction:
             module, prefix = module.net, prefix + ("net",)
-        elif num_inputs > 1 and type(module) is not MLP:
+        if type(module) not in (MLP, nn.Sequential) or (num_inputs > 1 and type(module) is not MLP):
             return None
         layers = _flatten(module, prefix)
         if layers is None or not any(isinstance(layer, tuple) for layer in layers):
             return None
         return cls(layers)
 
-    def __call__(
-        self, params: TensorDictBase, *inputs: Tensor, detach: bool = False, index: int | slice | None = None
-    ) -> Tensor:
+    def __call__(self, params: TensorDictBase, *inputs: Tensor, detach: bool = False) -> Tensor:
         """The network's output; weights stacked as [E, out, in] give [E, B, out] from [B, in].
-        ``index`` picks critics of the stack (an int: one, unstacked).
 
         A stack runs in the transposed layout, hᵀ = W hᵀ + b over [E, features, B]: the weight's
         gradient, gᵀ h, then comes out as [E, out, in], where h Wᵀ's would be its transpose and
@@ -115,8 +95,6 @@ class LinearChain:
                 continue
             fresh = True
             weight, bias = layer
-            if index is not None:
-                weight, bias = weight[index], None if bias is None else bias[index]
             if detach:
                 weight, bias = weight.detach(), None if bias is None else bias.detach()
             if weight.dim() == 2:
@@ -188,124 +166,133 @@ def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...]
     return layers
 
 
-class ActorCriticLoss(LossModule):
-    """Base of DDPG, TD3 and SAC: twin critics under ``qvalue_network_params`` (stacked on dim 0).
 
-    Subclasses call ``_init_critics`` then implement ``forward(batch) -> TensorDict`` of ``loss_*``
-    terms. The batch is read, never written.
+
+def torchrl_out_keys(cls: type) -> list:
+    """A TorchRL loss's class-level ``out_keys``. tensordict turns that list into a property at
+    the class's first instance; a subclass instantiated first must hold its own list."""
+    keys = cls.__dict__.get("out_keys")
+    return list(keys) if isinstance(keys, list) else list(cls._out_keys)
+
+
+class FastPath:
+    """The matmul path of a TorchRL actor-critic loss whose critic is an MLP.
+
+    Mixed into a subclass of TorchRL's loss, after its ``__init__``: ``init_fast_path(critic)``
+    names the critic (``"qvalue_network"``, stacked critics; ``"value_network"``, DDPG's one).
+    ``takes_fast_path(batch)`` says, per call, whether ``forward`` may take this path; everything
+    else is TorchRL's code. The path reads the loss's ``tensor_keys`` and its TD0 estimator's
+    keys and γ, reduces with TorchRL's ``_reduce_loss`` (``priority_weight``, loss masks, "mean"
+    or "sum") and writes ``td_error`` into the batch as TorchRL's does.
     """
 
-    gamma: float
-    actor_network: TensorDictModule
-    actor_network_params: TensorDictBase
-    target_actor_network_params: TensorDictBase
-    qvalue_network: TensorDictModule
-    qvalue_network_params: TensorDictBase
-    target_qvalue_network_params: TensorDictBase
-    value_network: TensorDictModule
-    value_network_params: TensorDictBase
-    target_value_network_params: TensorDictBase
+    _critic: str
+    _critic_chain: LinearChain | None
 
-    def _init_bounds(self, actor_network: TensorDictModule, action_spec: Bounded | None) -> None:
-        """The action bounds, as buffers so that they follow the loss to its device."""
-        self.action_spec = find_action_spec(actor_network, action_spec)
-        self.register_buffer("action_low", self.action_spec.space.low.clone())
-        self.register_buffer("action_high", self.action_spec.space.high.clone())
-
-    def _init_critics(
-        self, qvalue_network: TensorDictModule, num_qvalue_nets: int, target: bool = True
-    ) -> None:
-        if num_qvalue_nets < 1:
-            raise ValueError(f"num_qvalue_nets must be >= 1, got {num_qvalue_nets}")
-        self.num_qvalue_nets = num_qvalue_nets
-        self.convert_to_functional(
-            qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=target
-        )
-        if not hasattr(qvalue_network, "module") or not isinstance(qvalue_network.module, torch.nn.Module):
-            raise TypeError(
-                "qvalue_network must be a TensorDictModule (e.g. torchrl ValueOperator) wrapping one "
-                f"nn.Module, got {type(qvalue_network).__name__}"
-            )
-        self._q_in_keys = list(qvalue_network.in_keys)
-        self._q_param_keys = list(self.qvalue_network_params.keys(True, True))
-        self._q_param_names = [".".join(k[1:]) for k in self._q_param_keys]
-        self._q_chain = LinearChain.of(qvalue_network.module, ("module",), len(self._q_in_keys))
-        in_dims = (0,) + (None,) * len(self._q_in_keys)
-        self._q_ensemble = torch.vmap(self._q_call, in_dims, randomness="different")
+    def init_fast_path(self, critic: str, separate_losses: bool) -> None:
+        module = getattr(self, critic)
+        self._critic = critic
+        self._critic_chain = None
+        # Shared actor/critic weights (separate_losses) are detached by TorchRL per term: general path.
+        if not separate_losses and isinstance(getattr(module, "module", None), nn.Module):
+            self._critic_chain = LinearChain.of(module.module, ("module",), len(module.in_keys))
         self._checked = False
 
     def _apply(self, fn, *args, **kwargs):
         """``.to()``/``.cuda()`` replace the parameter tensors: forget the chains' cached ones."""
-        for chain in (getattr(self, "_q_chain", None), getattr(self, "_head", None)):
+        for chain in (getattr(self, "_critic_chain", None), getattr(self, "_head", None)):
             if isinstance(chain, LinearChain):
                 chain.clear()
         return super()._apply(fn, *args, **kwargs)
 
-    def q_values(
-        self,
-        params: TensorDictBase,
-        src: TensorDictBase,
-        action: Tensor,
-        detach: bool = False,
-        critics: int | None = None,
-    ) -> Tensor:
-        """Q_i(s, a) for the first ``critics`` (default: all E) critics of ``params``: shape [E, B].
+    def takes_fast_path(self, batch: TensorDictBase) -> bool:
+        """MLP critics, a flat batch, a reduced loss and TorchRL's TD0 target (TD(λ) and TD(1)
+        need trajectories; TorchRL computes them)."""
+        estimator = self.value_estimator
+        return (
+            self._critic_chain is not None
+            and batch.batch_dims == 1
+            and self.reduction != "none"
+            and type(estimator) is TD0Estimator
+            and not estimator.average_rewards
+            and self.action_key in getattr(self, self._critic).in_keys
+        )
 
-        The critics share one module and differ by their slice of the stacked ``params``; one
-        ``torch.vmap`` over ``functional_call`` evaluates them all in a single batched call.
-        ``detach`` evaluates Q with frozen weights, so the actor's gradient stops at the action.
-        """
-        args = tuple(action if k == "action" else src.get(k) for k in self._q_in_keys)
-        critics = self.num_qvalue_nets if critics is None else critics
-        if self._q_chain is not None and action.dim() == 2:
-            if critics == 1:
-                return self._q_chain(params, *args, detach=detach, index=0).squeeze(-1).unsqueeze(0)
-            index = slice(None, critics) if critics < self.num_qvalue_nets else None
-            return self._q_chain(params, *args, detach=detach, index=index).squeeze(-1)
-        stacked = [params.get(k) for k in self._q_param_keys]
-        if detach:
-            stacked = [p.detach() for p in stacked]
-        if critics == 1:  # no ensemble to batch: skip vmap's overhead (DDPG, TD3's actor)
-            return self._q_call([p[0] for p in stacked], *args).unsqueeze(0)
-        return self._q_ensemble([p[:critics] for p in stacked], *args)
+    @property
+    def action_key(self):
+        """The key of the action the critic reads."""
+        return self.tensor_keys.action
 
-    def _q_call(self, params: list[Tensor], *args: Tensor) -> Tensor:
-        named = dict(zip(self._q_param_names, params))
-        return functional_call(self.qvalue_network.module, named, args, tie_weights=False).squeeze(-1)
+    def critic_params(self, target: bool = False) -> TensorDictBase:
+        """The critics' weights, or their target copy; without one (``delay_*=False``), TorchRL
+        bootstraps from the online weights, read here without their gradient."""
+        name = f"{self._critic}_params"
+        return self._modules[f"target_{name}"] if target and f"target_{name}" in self._modules else getattr(self, name)
+
+    def q_values(self, params: TensorDictBase, td: TensorDictBase, action: Tensor, detach: bool = False) -> Tensor:
+        """Q_i(s, a) of every critic of ``params``, [E, B]; E = 1 for an unstacked critic (DDPG)."""
+        args = [action if k == self.action_key else td.get(k) for k in getattr(self, self._critic).in_keys]
+        q = self._critic_chain(params, *args, detach=detach).squeeze(-1)
+        return q if q.dim() == 2 else q.unsqueeze(0)
 
     def td_target(self, batch: TensorDictBase, next_value: Tensor) -> Tensor:
-        """y = r + γ (1 − terminated) V(s'): truncation bootstraps, termination does not."""
-        reward = batch.get(("next", "reward")).squeeze(-1)
-        terminated = batch.get(("next", "terminated")).squeeze(-1)
-        return reward + self.gamma * (~terminated).to(reward.dtype) * next_value
+        """y = r + γⁿ (1 − terminated) V(s'), TorchRL's TD0 target: terminated defaults to done,
+        n to 1 (``steps_to_next_obs`` of an n-step batch); truncation bootstraps."""
+        estimator = self.value_estimator
+        keys = estimator.tensor_keys
+        reward = batch.get(("next", keys.reward))
+        terminated = batch.get(("next", keys.terminated), default=batch.get(("next", keys.done)))
+        if estimator.gamma.device != reward.device:
+            estimator.gamma = estimator.gamma.to(reward.device)
+        gamma = estimator.gamma
+        steps = batch.get(keys.steps_to_next_obs, default=None)
+        if steps is not None:
+            gamma = gamma ** steps.view_as(reward)
+        return (reward + gamma * (~terminated).to(reward.dtype) * next_value.unsqueeze(-1)).squeeze(-1)
 
-    def check_batch(self, batch: TensorDictBase, action_dim: int) -> None:
-        """Name the culprit of a bad batch once, instead of a shape error deep inside a matmul."""
-        if self._checked:
+    def reduce(self, loss: Tensor, batch: TensorDictBase) -> Tensor:
+        """TorchRL's reduction: importance weights (``priority_weight``) and loss masks included."""
+        return self._reduce_loss(loss, tensordict=batch, weights=self._maybe_get_priority_weight(batch))
+
+    def check_batch(self, batch: TensorDictBase) -> None:
+        """Name the culprit of a bad batch once, instead of a shape error deep inside a matmul.
+        Only for MLP critics: TorchRL's own errors speak for other networks and batch layouts."""
+        if self._checked or self._critic_chain is None:
             return
-        keys = set(batch.keys(include_nested=True))
-        for key in TRANSITION_KEYS:
-            if key not in keys:
-                raise BatchError(f"{type(self).__name__}: the batch has no key {key!r}")
-        if batch.get("action").shape[-1] != action_dim:
-            raise BatchError(
-                f"{type(self).__name__}: key 'action' has size {batch.get('action').shape[-1]} "
-                f"in its last dim, the actor's action space has {action_dim}"
-            )
-        obs = batch.get("observation")
-        if obs.shape != batch.get(("next", "observation")).shape:
-            raise BatchError(
-                f"{type(self).__name__}: key ('next', 'observation') has shape "
-                f"{tuple(batch.get(('next', 'observation')).shape)}, 'observation' has {tuple(obs.shape)}"
-            )
-        try:
-            with torch.no_grad():
-                self.policy_action(batch[:1].copy())
+        name = type(self).__name__
+        keys = set(batch.keys(True))
+        actor_keys = list(self.actor_network.in_keys)
+        critic_keys = list(getattr(self, self._critic).in_keys)
+        estimator_keys = self.value_estimator.tensor_keys
+        required = [
+            *dict.fromkeys(actor_keys + critic_keys),
+            *(("next", k) for k in dict.fromkeys(actor_keys + critic_keys) if k != self.action_key),
+            ("next", estimator_keys.reward),
+            ("next", estimator_keys.done),
+        ]
+        for key in required:
+            if unravel_key(key) not in keys:
+                raise BatchError(f"{name}: the batch has no key {unravel_key(key)!r}")
+        for key in actor_keys:
+            now, nxt = batch.get(key), batch.get(("next", key))
+            if now.shape != nxt.shape:
+                raise BatchError(
+                    f"{name}: key {unravel_key(('next', key))!r} has shape {tuple(nxt.shape)}, "
+                    f"{unravel_key(key)!r} has {tuple(now.shape)}"
+                )
+        device = batch.get(self.action_key).device
+        try:  # a trial action, on a forked generator: the first batch draws what TorchRL's would
+            with torch.no_grad(), torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+                action = self.policy_action(batch[:1].copy())
         except RuntimeError as err:
+            shapes = ", ".join(f"{unravel_key(k)!r} of shape {tuple(batch.get(k).shape)}" for k in actor_keys)
+            raise BatchError(f"{name}: {shapes} does not fit the actor network ({str(err).splitlines()[0]})") from None
+        given = batch.get(self.action_key)
+        if given.shape[-1] != action.shape[-1]:
             raise BatchError(
-                f"{type(self).__name__}: key 'observation' of shape {tuple(obs.shape)} does not fit "
-                f"the actor network ({str(err).splitlines()[0]})"
-            ) from None
+                f"{name}: key {self.action_key!r} has size {given.shape[-1]} in its last dim, "
+                f"the actor's actions have {action.shape[-1]}"
+            )
         self._checked = True
 
     def policy_action(self, td: TensorDictBase) -> Tensor:

@@ -39,6 +39,7 @@ from torchrl.objectives import SoftUpdate
 from collectors.envs import EnvError, inspect_env
 from losses import DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.cli import Parser, positive_int
+from pipeline.builder import paper_settings
 from pipeline.learner import Learner, build_loss
 from pipeline.simulator import simulate, simulate_together
 
@@ -90,9 +91,9 @@ LOSSES = {
 def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.device, width: int = 256) -> Learner:
     spec = Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
     make_actor = make_tanh_normal_actor if algo == "sac" else make_deterministic_actor
-    kwargs = {"gamma": 0.99, "action_spec": spec}
-    if impl.startswith("torchrl"):
-        kwargs["loss_function"] = "l2"  # the papers' MSE, as ours
+    kwargs = {"gamma": 0.99, "action_spec": spec, "loss_function": "l2"}  # the papers' MSE, on both sides
+    if not impl.startswith("torchrl"):
+        kwargs.update(paper_settings(algo), **({"policy_delay": 2} if algo == "td3" else {}))
     graphs = impl == "ours-cudagraphs"  # ours, compiled, its kernels replayed as CUDA graphs
     loss = build_loss(
         LOSSES[algo, "ours" if graphs else impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width),

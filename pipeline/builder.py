@@ -41,7 +41,8 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     else:
         cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
     value = make_value(info.obs_dim, **net) if a.name == "sac_v1" or _needs_value(cls) else None
-    kwargs = {"gamma": a.gamma, "action_spec": info.action_spec}
+    kwargs = {"gamma": a.gamma, "action_spec": info.action_spec, "loss_function": a.loss_function}
+    kwargs.update(paper_settings(a.name) if not cfg.loss else {})
     if stochastic:
         kwargs.update(
             num_qvalue_nets=a.num_qvalue_nets,
@@ -70,6 +71,19 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
         raise ConfigError(
             f"{field}: {cls.__name__} cannot be built from this actor, critic and settings ({described(err)})"
         ) from None
+
+
+def paper_settings(algo: str) -> dict:
+    """Where the papers differ from TorchRL's defaults, the papers' choice, set explicitly: DDPG's
+    target actor (Lillicrap et al. 2015), TD3's in-loss policy delay and smoothing noise in
+    half-ranges (Fujimoto et al. 2018's code), SAC v1's critics on the whole batch and V's target
+    from the online critics and actor (Haarnoja et al. 2018)."""
+    return {
+        "sac": {},
+        "sac_v1": {"paper_v1": True, "delay_qvalue": False, "delay_actor": False},
+        "td3": {"relative_noise": True},
+        "ddpg": {"delay_actor": True},
+    }[algo]
 
 
 def _needs_value(cls: type) -> bool:

@@ -21,7 +21,8 @@ from collectors.guard import NON_FINITE_MODES
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 ALGOS = ("sac", "td3", "ddpg", "sac_v1")
-_SHARED = {"name", "lr", "gamma", "tau", "batch_size", "width", "depth"}
+_SHARED = {"name", "lr", "gamma", "tau", "batch_size", "width", "depth", "loss_function"}
+LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 _SAC = _SHARED | {"num_qvalue_nets", "alpha_init", "fixed_alpha", "target_entropy"}
 #: The ``algo.*`` fields each family reads. The others belong to another family: DDPG is TD3 with
 #: one critic, no smoothing and an actor step every update, fixed; SAC explores by sampling.
@@ -53,6 +54,7 @@ class AlgoConfig:
     batch_size: int = doc("transitions per update B", 256)
     width: int = doc("hidden units per layer", 256)
     depth: int = doc("hidden layers", 2)
+    loss_function: str = doc("the critics' regression: l2 (the papers' squared error), smooth_l1 or l1", "l2")
     num_qvalue_nets: int = doc("critics in the ensemble (twin Q = 2; DDPG uses 1)", 2)
     alpha_init: float = doc("initial temperature α (SAC)", 1.0)
     fixed_alpha: bool = doc("keep α fixed instead of learning it (SAC)", False)
@@ -262,6 +264,8 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(f"cuda_graphs: needs the learner on a CUDA device, and device={c.device!r} is the CPU here")
     if c.threads < 0:
         raise ConfigError(f"threads: must be >= 0, got {c.threads}")
+    if a.loss_function not in LOSS_FUNCTIONS:
+        raise ConfigError(f"algo.loss_function: {a.loss_function!r}; accepted: {', '.join(LOSS_FUNCTIONS)}")
     if not 0 <= a.gamma <= 1:
         raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
     if not 0 < a.tau <= 1:
@@ -311,9 +315,7 @@ def _deterministic(cls: type) -> bool:
     actor's mode while the workers explore by sampling it."""
     import torchrl.objectives as trl
 
-    from losses import TD3Loss  # DDPGLoss is one
-
-    return issubclass(cls, (TD3Loss, trl.DDPGLoss, trl.TD3Loss, trl.TD3BCLoss))
+    return issubclass(cls, (trl.DDPGLoss, trl.TD3Loss, trl.TD3BCLoss))  # ours subclass TorchRL's
 
 
 def _on_cuda(device: str) -> bool:

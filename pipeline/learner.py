@@ -25,20 +25,17 @@ log = logging.getLogger(__name__)
 def build_loss(cls: type[LossModule], actor, qvalue, value=None, **kwargs) -> LossModule:
     """Construct a loss class from the actor and critic(s), TorchRL's or ours.
 
-    Our losses take ``gamma`` (and ``action_spec``) in the constructor; TorchRL's take the
-    discount through ``make_value_estimator``. Arguments the class does not accept are dropped
-    (a subclass that forwards ``**kwargs`` gets them all).
+    The discount goes through ``make_value_estimator(TD0, gamma=...)``, as TorchRL's losses take
+    it. Arguments the class does not accept are dropped (a subclass that forwards ``**kwargs``
+    gets them all).
     """
     gamma = kwargs.pop("gamma")
     params = inspect.signature(cls.__init__).parameters
     open_kwargs = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     accepted = {k: v for k, v in kwargs.items() if k in params or open_kwargs}
     args = (actor, qvalue) if value is None else (actor, qvalue, value)
-    if "gamma" in params and params["gamma"].default is not None:
-        loss = cls(*args, gamma=gamma, **accepted)
-    else:
-        loss = cls(*args, **accepted)
-        loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    loss = cls(*args, **accepted)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return loss
 
 

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
+from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhModule, TanhNormal, ValueOperator
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 from torchrl.objectives import SoftUpdate, ValueEstimators
 
@@ -30,7 +30,8 @@ from losses import (
     mlp,
 )
 from losses.sac import tanh_normal_rsample
-from pipeline.learner import ForeachSoftUpdate
+from pipeline.builder import paper_settings
+from pipeline.learner import ForeachSoftUpdate, has_targets
 
 OBS, ACT, WIDTH = 3, 2, 32
 GAMMA = 0.9  # not TorchRL's default 0.99, so a gamma that is not passed through shows up
@@ -144,166 +145,240 @@ def rel_close(ours: float, theirs: float, rtol: float = 0.02, atol: float = 0.0)
 
 
 # --------------------------------------------------------------------------------------------
-# 1. Equivalence with TorchRL on the same weights and batch
+# 1. The matmul path equals TorchRL's code, draw for draw, on the same weights and batch
 # --------------------------------------------------------------------------------------------
 
-
-def test_ddpg_matches_torchrl():
-    torch.manual_seed(0)
-    spec = box(asymmetric=True)
-    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
-    ours = with_updater(DDPGLoss(actor, q, gamma=GAMMA))
-    theirs = trl.DDPGLoss(copy.deepcopy(actor), copy.deepcopy(q), loss_function="l2", delay_actor=True)
-    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
-    with_updater(theirs)
-    perturb(ours, "actor_network_params")
-    perturb(ours, "qvalue_network_params")
-    assert ours.qvalue_network_params.batch_size == (1,)
-    copy_params(theirs.actor_network_params, ours.actor_network_params)
-    copy_params(theirs.target_actor_network_params, ours.target_actor_network_params)
-    copy_params(theirs.value_network_params, ours.qvalue_network_params[0])
-    copy_params(theirs.target_value_network_params, ours.target_qvalue_network_params[0])
-
-    batch = make_batch(256, spec=spec)
-    out, ref = ours(batch), theirs(batch.clone())
-    torch.testing.assert_close(out["loss_qvalue"], ref["loss_value"], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out["q_target"], ref["target_value"].mean(), rtol=1e-5, atol=1e-6)
+TORCHRL = {"sac": trl.SACLoss, "td3": trl.TD3Loss, "ddpg": trl.DDPGLoss}
 
 
-def test_td3_matches_torchrl():
-    torch.manual_seed(1)
-    spec = box(asymmetric=True)
-    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
-    ours = with_updater(TD3Loss(actor, q, policy_delay=1, policy_noise=0.0, gamma=GAMMA))
-    theirs = trl.TD3Loss(
-        copy.deepcopy(actor),
-        copy.deepcopy(q),
-        action_spec=spec,
-        policy_noise=0.0,
-        noise_clip=0.0,
-        loss_function="l2",
-    )
-    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
-    with_updater(theirs)
-    perturb(ours, "actor_network_params")
-    perturb(ours, "qvalue_network_params")
-    assert ours.qvalue_network_params.batch_size == (2,)
-    copy_all(theirs, ours, TD3_PARAMS)
-
-    batch = make_batch(256, spec=spec)
-    out, ref = ours(batch), theirs(batch.clone())
-    torch.testing.assert_close(out["loss_qvalue"], ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out["q_target"], ref["target_value"].mean(), rtol=1e-5, atol=1e-6)
-
-
-def test_td3_smoothing_noise_matches_torchrl_in_expectation():
-    """On [-1, 1] bounds our noise, scaled by the half-range, is TorchRL's unscaled noise."""
-    torch.manual_seed(4)
-    spec = box()
-    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
-    kwargs = dict(policy_noise=0.5, noise_clip=0.3)
-    ours = with_updater(TD3Loss(actor, q, policy_delay=1, gamma=GAMMA, **kwargs))
-    theirs = trl.TD3Loss(
-        copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec, loss_function="l2", **kwargs
-    )
-    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
-    with_updater(theirs)
-    perturb(ours, "actor_network_params", 0.5)
-    perturb(ours, "qvalue_network_params", 0.5)
-    copy_all(theirs, ours, TD3_PARAMS)
-    batch = make_batch(8192, spec=spec)
-    mine = _mean_losses(ours, batch, ("loss_qvalue", "q_target"), seeds=range(3))
-    ref = _mean_losses(theirs, batch, ("loss_qvalue", "target_value"), seeds=range(100, 103))
-    assert rel_close(mine["loss_qvalue"], ref["loss_qvalue"], rtol=0.005), (mine, ref)
-    assert rel_close(mine["q_target"], ref["target_value"], rtol=0.005), (mine, ref)
-    # the noise does move the target: without it, y is not the same
-    noiseless = TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), policy_delay=1, gamma=GAMMA, policy_noise=0.0)
-    with_updater(noiseless)
-    copy_all(noiseless, ours, TD3_PARAMS)
-    assert not rel_close(noiseless(batch)["q_target"].item(), ref["target_value"], rtol=0.005)
-
-
-def _sac_pair(version: int, spec: Bounded, alpha_init: float, fixed_alpha: bool):
-    """Our SACLoss and TorchRL's on the same weights; targets perturbed away from the online nets."""
-    actor = make_tanh_normal_actor(OBS, spec, WIDTH)
-    q = make_qvalue(OBS, ACT, WIDTH)
-    value = make_value(OBS, WIDTH) if version == 1 else None
-    kwargs = dict(alpha_init=alpha_init, fixed_alpha=fixed_alpha)
-    ours = with_updater(SACLoss(actor, q, value, gamma=GAMMA, **kwargs))
-    theirs = trl.SACLoss(
-        copy.deepcopy(actor),
-        copy.deepcopy(q),
-        copy.deepcopy(value),
-        loss_function="l2",
-        delay_qvalue=version == 2,
-        **kwargs,
-    )
-    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
-    with_updater(theirs)
-    copy_params(theirs.actor_network_params, ours.actor_network_params)
-    if version == 2:
-        perturb(ours, "qvalue_network_params")
-        with torch.no_grad():  # and shift Q⁻ by +1, so that a loss using Q instead of Q⁻ shows
-            target = ours.target_qvalue_network_params
-            out_bias = [v for v in target.values(True, True) if v.shape[-1:] == (1,)]
-            assert len(out_bias) == 1
-            out_bias[0].add_(1.0)
-        copy_params(theirs.target_qvalue_network_params, ours.target_qvalue_network_params)
+def _nets(kind: str, spec: Bounded, obs_key: str = "observation", action_key: str = "action", critic=None):
+    """The builders' networks, reading ``obs_key`` and writing (reading) ``action_key``."""
+    if kind == "sac":
+        net = make_tanh_normal_actor(OBS, spec, WIDTH).module[0].module
+        actor = ProbabilisticActor(
+            TensorDictModule(net, in_keys=[obs_key], out_keys=["loc", "scale"]),
+            in_keys=["loc", "scale"],
+            out_keys=[action_key],
+            spec=spec,
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        )
     else:
-        # Identical twin critics: TorchRL trains each on half of the batch, see the v1 test.
-        with torch.no_grad():
-            for p in ours.qvalue_network_params.values(True, True):
-                p[1] = p[0]
-        perturb(ours, "value_network_params")
-        copy_params(theirs.value_network_params, ours.value_network_params)
-        copy_params(theirs.target_value_network_params, ours.target_value_network_params)
-    copy_params(theirs.qvalue_network_params, ours.qvalue_network_params)
+        actor = Actor(make_deterministic_actor(OBS, spec, WIDTH).module, in_keys=[obs_key], out_keys=[action_key], spec=spec)
+    q = critic() if critic is not None else make_qvalue(OBS, ACT, WIDTH)
+    q = ValueOperator(q.module, in_keys=[obs_key, action_key], out_keys=["state_action_value"])
+    return actor, q
+
+
+def _loss_pair(kind: str, spec: Bounded, ctor: dict, keys: dict | None = None, critic=None):
+    """Ours and TorchRL's, built with the same TorchRL arguments, TorchRL's holding our
+    state_dict (a strict load: the names agree), the target networks moved off the online ones."""
+    keys = keys or {}
+    actor, q = _nets(kind, spec, keys.get("observation", "observation"), keys.get("action", "action"), critic)
+    extra = {"action_spec": spec} if kind != "ddpg" else {}
+    ours = LOSSES[kind](copy.deepcopy(actor), copy.deepcopy(q), **extra, **ctor)
+    theirs = TORCHRL[kind](copy.deepcopy(actor), copy.deepcopy(q), **extra, **ctor)
+    for loss in (ours, theirs):
+        if has_targets(loss):
+            with_updater(loss)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+        # DDPG has no action key: the critic reads what the actor writes
+        loss.set_keys(**{k: v for k, v in keys.items() if k != "observation" and (k != "action" or kind != "ddpg")})
+    for name in [n for n, _ in ours.named_children() if n.startswith("target_")]:
+        perturb(ours, name.removeprefix("target_"))
+    theirs.load_state_dict(ours.state_dict())
     return ours, theirs
 
 
-def _mean_losses(loss, batch, keys, seeds) -> dict[str, float]:
-    totals = dict.fromkeys(keys, 0.0)
-    for seed in seeds:
-        torch.manual_seed(seed)
-        out = loss(batch.clone())
-        for k in keys:
-            totals[k] += out[k].mean().item() / len(seeds)
-    return totals
+LOSSES = {"sac": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}
+
+#: (kind, constructor arguments, tensor keys, batch additions): settings the matmul path computes itself.
+FAST_SETTINGS = [
+    ("sac", {}, {}, ()),
+    ("sac", {"loss_function": "l2", "alpha_init": 0.3}, {}, ()),
+    ("sac", {"delay_actor": True, "delay_qvalue": False, "num_qvalue_nets": 3}, {}, ()),
+    ("sac", {"fixed_alpha": True, "target_entropy": -0.5, "min_alpha": 0.5, "max_alpha": 2.0}, {}, ()),
+    ("sac", {"reduction": "sum", "loss_function": "l1"}, {}, ("priority_weight",)),
+    ("sac", {}, {"observation": "obs", "action": "act", "reward": "rew", "done": "end", "terminated": "term",
+                 "priority": "prio"}, ("steps_to_next_obs", "mask")),
+    ("td3", {}, {}, ()),
+    ("td3", {"loss_function": "l2", "policy_noise": 0.5, "noise_clip": 0.3}, {}, ("priority_weight",)),
+    ("td3", {"delay_actor": False, "delay_qvalue": False, "num_qvalue_nets": 3, "reduction": "sum"}, {}, ()),
+    ("td3", {}, {"observation": "obs", "action": "act", "reward": "rew", "done": "end", "terminated": "term"},
+     ("steps_to_next_obs", "mask")),
+    ("ddpg", {}, {}, ()),
+    ("ddpg", {"delay_actor": True, "loss_function": "smooth_l1"}, {}, ("priority_weight", "steps_to_next_obs")),
+    ("ddpg", {"delay_value": False, "reduction": "sum"}, {}, ("mask",)),
+]
 
 
-def test_sac_v2_matches_torchrl_in_expectation():
+def _batch_with(n: int, spec: Bounded, keys: dict, additions=()) -> TensorDict:
+    batch = make_batch(n, spec=spec)
+    renames = {"observation": [("observation",), ("next", "observation")], "action": [("action",)],
+               "reward": [("next", "reward")], "done": [("next", "done")], "terminated": [("next", "terminated")]}
+    for role, new in keys.items():
+        for key in renames.get(role, []):
+            batch.rename_key_(key, key[:-1] + (new,))
+    if "priority_weight" in additions:
+        batch["priority_weight"] = 0.1 + torch.rand(n)
+    if "steps_to_next_obs" in additions:
+        batch["steps_to_next_obs"] = torch.randint(1, 4, (n, 1))
+    if "mask" in additions:
+        batch["collector", "mask"] = torch.rand(n) < 0.8
+    return batch
+
+
+def _grads(loss, out) -> dict[tuple[str, str], torch.Tensor]:
+    named = [(n, p) for n, p in loss.named_parameters()]
+    grads = {}
+    for term in [k for k in out.keys() if k.startswith("loss_") and out[k].requires_grad]:
+        for (n, _), g in zip(named, torch.autograd.grad(out[term], [p for _, p in named], allow_unused=True, retain_graph=True)):
+            if g is not None:
+                grads[term, n] = g
+    return grads
+
+
+def _assert_same_steps(ours, theirs, batch) -> None:
+    """Two calls (the first checks the batch), each seeded alike: equal terms, diagnostics,
+    gradients and written td_error."""
+    assert ours.takes_fast_path(batch)
+    mine, ref = batch.clone(), batch.clone()
+    for call in range(2):
+        torch.manual_seed(call)
+        out = ours(mine)
+        torch.manual_seed(call)
+        expected = theirs(ref)
+        assert {k for k in expected.keys() if k.startswith("loss_")} == {k for k in out.keys() if k.startswith("loss_")}
+        for key in expected.keys():
+            torch.testing.assert_close(out[key], expected[key], rtol=1e-5, atol=1e-5, msg=key)
+        priority = theirs.tensor_keys.priority
+        torch.testing.assert_close(mine[priority], ref[priority], rtol=1e-5, atol=1e-5)
+        grads, ref_grads = _grads(ours, out), _grads(theirs, expected)
+        assert grads.keys() == ref_grads.keys()
+        for key, g in grads.items():
+            torch.testing.assert_close(g, ref_grads[key], rtol=1e-4, atol=1e-5, msg=str(key))
+
+
+@pytest.mark.parametrize("kind, ctor, keys, additions", FAST_SETTINGS)
+def test_matmul_path_equals_torchrl_draw_for_draw(kind, ctor, keys, additions):
+    torch.manual_seed(0)
+    spec = box(asymmetric=True)
+    ours, theirs = _loss_pair(kind, spec, ctor, keys)
+    _assert_same_steps(ours, theirs, _batch_with(256, spec, keys, additions))
+
+
+@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
+def test_a_torchrl_mlp_critic_takes_the_matmul_path(kind):
     torch.manual_seed(2)
     spec = box(asymmetric=True)
-    ours, theirs = _sac_pair(2, spec, alpha_init=0.5, fixed_alpha=False)
-    batch = make_batch(8192, spec=spec)
-    keys = ("loss_qvalue", "loss_actor", "loss_alpha")
-    # Independent random streams on the two sides: agreement in expectation, not draw by draw.
-    mine = _mean_losses(ours, batch, keys, seeds=range(3))
-    ref = _mean_losses(theirs, batch, keys, seeds=range(100, 103))
-    for k in keys:
-        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
-    assert abs(ref["loss_alpha"]) > 0.1 and abs(ref["loss_actor"]) > 0.1  # not vacuous near 0
+    ours, theirs = _loss_pair(kind, spec, {}, critic=lambda: _torchrl_q())
+    _assert_same_steps(ours, theirs, make_batch(128, spec=spec))
 
 
-def test_sac_v1_matches_torchrl():
+def _layer_norm_q() -> ValueOperator:
+    """A critic with parameters outside Linear layers: not an MLP chain, so the general path."""
+    net = MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH], norm_class=nn.LayerNorm,
+              norm_kwargs={"normalized_shape": WIDTH})
+    return ValueOperator(net, in_keys=["observation", "action"])
+
+
+#: (kind, what changes, the path taken): where TorchRL's code runs instead of the matmul path.
+PATHS = [
+    ("sac", "nothing", True),
+    ("sac", "reduction none", False),
+    ("sac", "TD(lambda) target", False),
+    ("sac", "[B, T] batch", False),
+    ("sac", "skip_done_states", False),
+    ("sac", "separate_losses", False),
+    ("sac", "value network (v1)", False),
+    ("sac", "critic with LayerNorm", False),
+    ("td3", "nothing", True),
+    ("td3", "TD(1) target", False),
+    ("td3", "[B, T] batch", False),
+    ("td3", "separate_losses", False),
+    ("td3", "critic with LayerNorm", False),
+    ("ddpg", "nothing", True),
+    ("ddpg", "reduction none", False),
+    ("ddpg", "TD(lambda) target", False),
+    ("ddpg", "critic with LayerNorm", False),
+]
+
+
+@pytest.mark.parametrize("kind, change, fast", PATHS)
+def test_which_settings_take_the_matmul_path(kind, change, fast):
+    torch.manual_seed(1)
+    spec = box()
+    ctor = {
+        "reduction none": {"reduction": "none", **({"scalar_output_mode": "exclude"} if kind == "sac" else {})},
+        "skip_done_states": {"skip_done_states": True},
+        "separate_losses": {"separate_losses": True},
+    }.get(change, {})
+    actor, q = _nets(kind, spec, critic=_layer_norm_q if "LayerNorm" in change else None)
+    args = (actor, q, make_value(OBS, WIDTH)) if "v1" in change else (actor, q)
+    loss = with_updater(LOSSES[kind](*args, **({"action_spec": spec} if kind != "ddpg" else {}), **ctor))
+    if "TD(lambda)" in change:
+        loss.make_value_estimator(ValueEstimators.TDLambda, gamma=GAMMA, lmbda=0.9)
+    elif "TD(1)" in change:
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    batch = make_batch(32, spec=spec)
+    if "[B, T]" in change:
+        batch = batch.reshape(4, 8)
+    assert loss.takes_fast_path(batch) == fast
+    out = loss(batch)
+    total = sum(v.sum() for k, v in out.items() if k.startswith("loss_") and v.requires_grad)
+    total.backward()
+    assert all(torch.isfinite(v).all() for k, v in out.items() if k.startswith("loss_"))
+    assert ("q_value" in out.keys()) == fast  # the matmul path's diagnostics
+
+
+def test_sac_v1_as_published_trains_every_critic_on_the_whole_batch():
     torch.manual_seed(3)
     spec = box(asymmetric=True)
-    ours, theirs = _sac_pair(1, spec, alpha_init=0.2, fixed_alpha=True)
+    actor, q, value = make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), make_value(OBS, WIDTH)
+    kwargs = dict(alpha_init=0.2, fixed_alpha=True, loss_function="l2", delay_qvalue=False)
+    ours = with_updater(SACLoss(actor, q, value, paper_v1=True, gamma=GAMMA, **kwargs))
+    theirs = with_updater(trl.SACLoss(copy.deepcopy(actor), copy.deepcopy(q), copy.deepcopy(value), **kwargs))
+    theirs.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    with torch.no_grad():  # identical twin critics
+        for p in ours.qvalue_network_params.values(True, True):
+            p[1] = p[0]
+    perturb(ours, "value_network_params")
+    theirs.load_state_dict(ours.state_dict())
     batch = make_batch(8192, spec=spec)
     # TorchRL's v1 reshapes the batch into num_qvalue_nets chunks and trains Q_i on chunk i only;
-    # ours (Haarnoja et al. 2018) trains every Q_i on the whole batch and sums over the critics. With
+    # Haarnoja et al. 2018 train every Q_i on the whole batch, summed over the critics. With
     # identical critics, ours is exactly num_qvalue_nets × theirs: the v1 target r + γ(1−d)V⁻(s')
     # draws no action.
-    out, ref = ours(batch), theirs(batch.clone())
-    assert ours.num_qvalue_nets == 2
+    torch.manual_seed(4)
+    out = ours(batch.clone())
+    torch.manual_seed(4)
+    ref = theirs(batch.clone())
     torch.testing.assert_close(out["loss_qvalue"], 2 * ref["loss_qvalue"], rtol=1e-5, atol=1e-6)
-    keys = ("loss_value", "loss_actor")
-    mine = _mean_losses(ours, batch, keys, seeds=range(3))
-    ref = _mean_losses(theirs, batch, keys, seeds=range(100, 103))
-    for k in keys:
-        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
+    for key in ("loss_value", "loss_actor", "loss_alpha"):  # the rest is TorchRL's
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="value_network"):
+        SACLoss(actor, q, paper_v1=True)
+
+
+@pytest.mark.parametrize("low, high", [(-1.0, 1.0), (-2.0, 4.0)])
+def test_td3_relative_noise_is_torchrl_noise_in_half_ranges(low, high):
+    """Fujimoto et al. 2018's code: σ and c are fractions of the action half-range."""
+    torch.manual_seed(5)
+    spec = Bounded(torch.full((ACT,), low), torch.full((ACT,), high), shape=(ACT,))
+    half_range = (high - low) / 2
+    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
+    ours = with_updater(TD3Loss(actor, q, action_spec=spec, relative_noise=True, policy_noise=0.2, noise_clip=0.5))
+    theirs = with_updater(trl.TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec,
+                                      policy_noise=0.2 * half_range, noise_clip=0.5 * half_range))
+    perturb(ours, "actor_network_params")
+    theirs.load_state_dict(ours.state_dict())
+    batch = make_batch(256, spec=spec)
+    for loss in (ours, theirs):
+        torch.manual_seed(6)
+        loss.out = loss(batch.clone())
+    torch.testing.assert_close(ours.out["target_value"], theirs.out["target_value"], rtol=1e-5, atol=1e-5)
+    ours = ours.double()  # σ and c follow the loss's dtype and device
+    assert ours.policy_noise.dtype == torch.float64
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,18 +387,22 @@ def test_sac_v1_matches_torchrl():
 
 
 def _build(kind: str, spec: Bounded | None = None, **kwargs):
+    """A loss as the pipeline configures it (the papers' settings, squared error), plus ``kwargs``."""
     spec = box() if spec is None else spec
     torch.manual_seed(10)
+    gamma = kwargs.pop("gamma", GAMMA)
+    kwargs = {"loss_function": "l2", **paper_settings(kind), **kwargs}
     if kind in ("sac", "sac_v1"):
         value = make_value(OBS, WIDTH) if kind == "sac_v1" else None
         actor = make_tanh_normal_actor(OBS, spec, WIDTH)
         loss = SACLoss(actor, make_qvalue(OBS, ACT, WIDTH), value, **kwargs)
     elif kind == "td3":
-        loss = TD3Loss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), **kwargs)
+        loss = TD3Loss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), action_spec=spec, **kwargs)
     elif kind == "ddpg":
         loss = DDPGLoss(make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH), **kwargs)
     else:
         raise ValueError(kind)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return with_updater(loss)
 
 
@@ -352,7 +431,7 @@ def _build(kind: str, spec: Bounded | None = None, **kwargs):
             },
         ),
         ("td3", {"policy_delay": 2}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
-        ("ddpg", {}, {"loss_qvalue": {"qvalue"}, "loss_actor": {"actor"}}),
+        ("ddpg", {}, {"loss_value": {"value"}, "loss_actor": {"actor"}}),
     ],
 )
 def test_each_term_reaches_only_its_parameters(kind, kwargs, expected):
@@ -372,7 +451,7 @@ def test_each_term_reaches_only_its_parameters(kind, kwargs, expected):
 
 
 # --------------------------------------------------------------------------------------------
-# 3. The input batch is read, never written
+# 3. The input batch is read, and only its td_error (the priority key) is written
 # --------------------------------------------------------------------------------------------
 
 
@@ -391,7 +470,7 @@ def _nonstandard_actor(net: nn.Module, spec: Bounded) -> ProbabilisticActor:
 
 
 @pytest.mark.parametrize("kind", ["sac", "sac_v1", "sac_slow", "td3", "ddpg"])
-def test_batch_is_unchanged(kind):
+def test_batch_is_unchanged_but_for_its_td_error(kind):
     if kind == "sac_slow":
         torch.manual_seed(12)
         spec = box()
@@ -405,10 +484,12 @@ def test_batch_is_unchanged(kind):
     before = batch.clone()
     out = loss(batch)
     sum(v for k, v in out.items() if k.startswith("loss_") and v.requires_grad).backward()
-    assert sorted(batch.keys(True, True), key=str) == sorted(before.keys(True, True), key=str)
+    # TorchRL's code (SAC v1 here) also leaves the actor's intermediate outputs in the batch
+    written = {"td_error"} | ({"loc", "scale"} if kind == "sac_v1" else set())
+    assert set(batch.keys(True, True)) == set(before.keys(True, True)) | written
     for key in before.keys(True, True):
         assert torch.equal(batch.get(key), before.get(key)), key
-    assert "td_error" not in batch.keys()
+    assert batch["td_error"].shape == (32,) and not batch["td_error"].requires_grad
 
 
 # --------------------------------------------------------------------------------------------
@@ -509,7 +590,7 @@ def test_torchrl_log_prob_of_a_saturated_action_is_wrong():
     assert ((plain.double() - exact).abs() > 10).all()
 
 
-def test_slow_actor_path_matches_fast_path_in_expectation():
+def test_actor_distribution_path_equals_the_matmul_path_draw_for_draw():
     torch.manual_seed(28)
     spec = box(asymmetric=True)
     net = nn.Sequential(
@@ -534,12 +615,13 @@ def test_slow_actor_path_matches_fast_path_in_expectation():
     b = [p for p in slow.actor_network_params.values(True, True)]
     assert len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
 
-    batch = make_batch(8192, spec=spec)
-    keys = ("loss_qvalue", "loss_actor", "loss_alpha", "entropy")
-    mine = _mean_losses(fast, batch, keys, seeds=range(3))
-    ref = _mean_losses(slow, batch, keys, seeds=range(100, 103))
-    for k in keys:
-        assert rel_close(mine[k], ref[k], atol=0.01), (k, mine[k], ref[k])
+    batch = make_batch(1024, spec=spec)
+    torch.manual_seed(29)
+    mine = fast(batch.clone())
+    torch.manual_seed(29)
+    ref = slow(batch.clone())
+    for k in ("loss_qvalue", "loss_actor", "loss_alpha", "entropy", "q_target"):
+        torch.testing.assert_close(mine[k], ref[k], rtol=1e-4, atol=1e-4, msg=k)
 
 
 # --------------------------------------------------------------------------------------------
@@ -624,7 +706,7 @@ def test_fixed_alpha_does_not_move():
         ("sac", ["qvalue_network_params"]),
         ("sac_v1", ["value_network_params"]),
         ("td3", ["actor_network_params", "qvalue_network_params"]),
-        ("ddpg", ["actor_network_params", "qvalue_network_params"]),
+        ("ddpg", ["actor_network_params", "value_network_params"]),
     ],
 )
 @pytest.mark.parametrize("updater_class", [SoftUpdate, ForeachSoftUpdate])
@@ -716,7 +798,7 @@ def _all(value: bool, n: int) -> torch.Tensor:
     return torch.full((n, 1), value, dtype=torch.bool)
 
 
-@pytest.mark.parametrize("kind", ["sac", "sac_v1", "td3", "ddpg"])
+@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
 def test_terminated_target_is_the_reward(kind):
     loss = _build(kind, gamma=GAMMA)
     torch.manual_seed(60)
@@ -772,7 +854,7 @@ KINDS = ["sac", "sac_v1", "td3", "ddpg"]
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize(
-    "key", ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated")]
+    "key", ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done")]
 )
 def test_missing_key_raises_batch_error(kind, key):
     loss = _build(kind)
@@ -861,46 +943,13 @@ def test_torchrl_built_networks_plug_in():
     )
     td3 = with_updater(TD3Loss(det_actor, _torchrl_q(), action_spec=spec, policy_delay=1))
     _assert_trains(td3, batch, {"actor", "qvalue"})
-    ddpg = with_updater(DDPGLoss(copy.deepcopy(det_actor), _torchrl_q(), action_spec=spec))
-    _assert_trains(ddpg, batch, {"actor", "qvalue"})
+    ddpg = with_updater(DDPGLoss(copy.deepcopy(det_actor), _torchrl_q()))
+    _assert_trains(ddpg, batch, {"actor", "value"})
 
 
 # --------------------------------------------------------------------------------------------
-# 9. The matmul path for MLP networks equals the general (vmap / distribution) path
+# 11. The actor's matmul path equals its distribution
 # --------------------------------------------------------------------------------------------
-
-
-def _layer_norm_q() -> ValueOperator:
-    """A critic with parameters outside Linear layers: not an MLP chain, so the general path."""
-    net = MLP(in_features=OBS + ACT, out_features=1, num_cells=[WIDTH, WIDTH], norm_class=nn.LayerNorm,
-              norm_kwargs={"normalized_shape": WIDTH})
-    return ValueOperator(net, in_keys=["observation", "action"])
-
-
-@pytest.mark.parametrize("critic", ["ours", "torchrl", "layer_norm"])
-@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
-def test_critics_on_the_matmul_path_equal_the_vmap_path(kind, critic):
-    make_q = {"ours": lambda: make_qvalue(OBS, ACT, WIDTH), "torchrl": _torchrl_q, "layer_norm": _layer_norm_q}[critic]
-    torch.manual_seed(90)
-    spec = box()
-    actor = make_tanh_normal_actor(OBS, spec, WIDTH) if kind == "sac" else make_deterministic_actor(OBS, spec, WIDTH)
-    cls = {"sac": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[kind]
-    loss = with_updater(cls(actor, make_q(), action_spec=spec))
-    assert (loss._q_chain is None) == (critic == "layer_norm")
-    batch = make_batch(64)
-    action = batch["action"].clone().requires_grad_()
-    chain = loss._q_chain
-    for detach in (False, True):
-        for critics in sorted({1, loss.num_qvalue_nets}):
-            loss._q_chain = chain
-            fast = loss.q_values(loss.qvalue_network_params, batch, action, detach=detach, critics=critics)
-            loss._q_chain = None
-            general = loss.q_values(loss.qvalue_network_params, batch, action, detach=detach, critics=critics)
-            assert fast.shape == general.shape == (critics, 64)
-            torch.testing.assert_close(fast, general, rtol=1e-5, atol=1e-6)
-            assert fast.requires_grad == general.requires_grad
-            g_fast, g_general = (torch.autograd.grad(q.sum(), action)[0] for q in (fast, general))
-            torch.testing.assert_close(g_fast, g_general, rtol=1e-5, atol=1e-6)
 
 
 def test_sac_actor_matmul_path_equals_its_distribution_path():

@@ -7,6 +7,7 @@ tau: 0.005
 batch_size: 256
 width: 256
 depth: 2
+loss_function: l2   # the papers' squared error (TorchRL's SAC and TD3 default to smooth_l1)
 num_qvalue_nets: 2
 alpha_init: 0.2
 fixed_alpha: true
