@@ -87,10 +87,11 @@ def paper_settings(algo: str) -> dict:
 
 
 def _needs_value(cls: type) -> bool:
-    """A loss that must have a state-value network V(s) (TorchRL's IQLLoss): one is built."""
+    """A loss that must have a state-value network V(s) beside its Q critic (TorchRL's IQLLoss):
+    one is built. DDPG's ``value_network`` is its Q critic."""
     params = inspect.signature(cls.__init__).parameters
     value = params.get("value_network")
-    return "actor_network" in params and value is not None and value.default is inspect.Parameter.empty
+    return {"actor_network", "qvalue_network"} <= set(params) and value is not None and value.default is inspect.Parameter.empty
 
 
 def resolve_device(name: str) -> torch.device:

@@ -195,12 +195,30 @@ class Learner:
         # None attribute until then) is registered first, so that the strict load finds it.
         own = self.loss.state_dict(keep_vars=True)
         for name, value in state["loss"].items():
-            if "." not in name and name not in own and getattr(self.loss, name, None) is None:
-                if hasattr(self.loss, name):
-                    delattr(self.loss, name)
+            if "." not in name and name not in own and hasattr(self.loss, name) and getattr(self.loss, name) is None:
+                delattr(self.loss, name)
                 self.loss.register_buffer(name, value.to(self.device))
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        own, saved = set(self.loss.state_dict()), set(state["loss"])
+        if own != saved:
+            names = [f"{what} {', '.join(sorted(keys)[:3])}" for what, keys in (("lacks", own - saved), ("has extra", saved - own)) if keys]
+            raise ConfigError(
+                f"checkpoint: its loss state does not fit this {type(self.loss).__name__} (it {'; it '.join(names)}): "
+                "it was written by another loss or offpolicy version; start a new run"
+            )
+        # TensorDictParams' load copies a tensor of another shape by broadcasting it, silently
+        current = self.loss.state_dict()
+        for name in sorted(saved):
+            value = state["loss"][name]
+            if isinstance(value, torch.Tensor) and value.shape != current[name].shape:
+                raise ConfigError(
+                    f"checkpoint: its {name} has shape {tuple(value.shape)}, this {type(self.loss).__name__}'s "
+                    f"{tuple(current[name].shape)}: it was written for other network sizes; start a new run"
+                )
+        try:
+            self.loss.load_state_dict(state["loss"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError) as err:  # same names, other shapes or parameter groups
+            raise ConfigError(f"checkpoint: its learner state does not fit this {type(self.loss).__name__} ({described(err)})") from None
         self.updates = state["updates"]
         self.version = state["version"]
         self._actor_term_seen = state["actor_term_seen"]

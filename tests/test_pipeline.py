@@ -110,7 +110,8 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert summary["learner_threads"] == (2 if "threads=2" in extra else threads)
     assert torch.get_num_threads() == threads, "the run gives the threads back"
     tags = scalars(run_dir)
-    assert {"train/loss_qvalue", "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
+    critic = "train/loss_value" if algo == "ddpg" else "train/loss_qvalue"  # TorchRL's names
+    assert {critic, "train/loss_actor", "eval/return_mean", "perf/updates_per_s",
             "perf/env_frames_per_s", "perf/utd_ratio", "train/policy_lag", "train/buffer_size",
             "train/episode_return"} <= tags
     if algo == "sac":

@@ -1,4 +1,4 @@
-# DDPG (Lillicrap et al. 2015) as a configured TD3: one critic, no smoothing, actor every update.
+# DDPG (Lillicrap et al. 2015): one critic, target actor and critic, an actor step every update.
 name: ddpg
 lr: 3.0e-4
 gamma: 0.99
