@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import unravel_key
 from torch import Tensor, nn
 from torchrl.modules import MLP
+from torchrl.objectives import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 
 from losses.networks import StateAction
@@ -178,7 +179,7 @@ def torchrl_out_keys(cls: type) -> list:
 class FastPath:
     """The matmul path of a TorchRL actor-critic loss whose critic is an MLP.
 
-    Mixed into a subclass of TorchRL's loss, after its ``__init__``: ``init_fast_path(critic)``
+    Mixed into a subclass of TorchRL's loss, after its ``__init__``: ``init_fast_path(critic, ...)``
     names the critic (``"qvalue_network"``, stacked critics; ``"value_network"``, DDPG's one).
     ``takes_fast_path(batch)`` says, per call, whether ``forward`` may take this path; everything
     else is TorchRL's code. The path reads the loss's ``tensor_keys`` and its TD0 estimator's
@@ -189,7 +190,9 @@ class FastPath:
     _critic: str
     _critic_chain: LinearChain | None
 
-    def init_fast_path(self, critic: str, separate_losses: bool) -> None:
+    def init_fast_path(self, critic: str, separate_losses: bool, gamma: float | None) -> None:
+        if gamma is not None:  # the TD0 discount given to the constructor, which TorchRL's refuse
+            self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         module = getattr(self, critic)
         self._critic = critic
         self._critic_chain = None

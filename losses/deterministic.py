@@ -13,7 +13,6 @@ from torch import Tensor
 from torchrl.data import TensorSpec
 from torchrl.objectives import DDPGLoss as TorchRLDDPGLoss
 from torchrl.objectives import TD3Loss as TorchRLTD3Loss
-from torchrl.objectives import ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
 from losses.common import FastPath, stats, torchrl_out_keys
@@ -120,8 +119,6 @@ class TD3Loss(DeterministicPath, TorchRLTD3Loss):
             deactivate_vmap=deactivate_vmap,
             use_prioritized_weights=use_prioritized_weights,
         )
-        if gamma is not None:
-            self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.relative_noise = relative_noise
         if relative_noise:  # per-dimension σ and c, as buffers that follow the loss to its device
             half_range = (self.max_action - self.min_action) / 2
@@ -135,7 +132,7 @@ class TD3Loss(DeterministicPath, TorchRLTD3Loss):
         if policy_delay > 1:
             self.register_state_dict_post_hook(_save_phase)
             self.register_load_state_dict_pre_hook(_load_phase)
-        self.init_fast_path("qvalue_network", separate_losses)
+        self.init_fast_path("qvalue_network", separate_losses, gamma)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -208,9 +205,7 @@ class DDPGLoss(DeterministicPath, TorchRLDDPGLoss):
             reduction=reduction,
             use_prioritized_weights=use_prioritized_weights,
         )
-        if gamma is not None:
-            self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.init_fast_path("value_network", separate_losses)
+        self.init_fast_path("value_network", separate_losses, gamma)
 
     @property
     def action_key(self):

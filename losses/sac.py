@@ -13,7 +13,6 @@ from torchrl.data import TensorSpec
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 from torchrl.objectives import SACLoss as TorchRLSACLoss
-from torchrl.objectives import ValueEstimators
 from torchrl.objectives.sac import compute_rsample_log_prob
 from torchrl.objectives.utils import distance_loss
 
@@ -133,9 +132,7 @@ class SACLoss(FastPath, TorchRLSACLoss):
             scalar_output_mode=scalar_output_mode,
         )
         self.paper_v1 = paper_v1
-        if gamma is not None:
-            self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.init_fast_path("qvalue_network", separate_losses)
+        self.init_fast_path("qvalue_network", separate_losses, gamma)
         self._head = None
         net = tanh_normal_net(self.actor_network)
         if net is not None and not separate_losses:

@@ -203,7 +203,7 @@ def test_readme_custom_loss_example_trains(tmp_path, monkeypatch):
     source = readme.split("# my_losses.py\n", 1)[1].split("```", 1)[0]
     (tmp_path / "my_losses.py").write_text(source)
     monkeypatch.syspath_prepend(str(tmp_path))
-    summary = run(tmp_path, "loss=my_losses:HuberSAC", "total_frames=800", "eval_every=10000")
+    summary = run(tmp_path, "loss=my_losses:FloorSAC", "total_frames=800", "eval_every=10000")
     assert summary["updates"] >= 300
     assert {"train/loss_actor", "train/loss_qvalue"} <= scalars(Path(summary["run_dir"]))
 
