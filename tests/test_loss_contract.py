@@ -254,3 +254,42 @@ def test_tensordict_params_load_a_tensor_of_another_shape_silently():
     loss.load_state_dict(state)  # no error
     weight = loss.qvalue_network_params["module", "net", "0", "weight"]
     assert weight.shape == (2, 32, 5) and torch.equal(weight[..., 4], state[key][..., 0])
+
+
+def test_td3_takes_bounds_as_its_action_spec():
+    torch.manual_seed(8)
+    spec = box()
+    actor, q = make_deterministic_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)
+    by_spec = TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), action_spec=spec, gamma=GAMMA)
+    by_bounds = TD3Loss(copy.deepcopy(actor), copy.deepcopy(q), bounds=(-torch.ones(ACT), torch.ones(ACT)), gamma=GAMMA)
+    by_bounds.load_state_dict(by_spec.state_dict())
+    for loss in (by_spec, by_bounds):
+        SoftUpdate(loss, tau=0.01)
+    batch = make_batch(32)
+    outs = []
+    for loss in (by_spec, by_bounds):
+        torch.manual_seed(9)
+        outs.append(loss(batch.clone()))
+    torch.testing.assert_close(outs[0]["loss_qvalue"], outs[1]["loss_qvalue"])
+    with pytest.raises(ValueError, match="but not both"):
+        TD3Loss(actor, q, action_spec=spec, bounds=(-1.0, 1.0))
+
+
+@pytest.mark.parametrize(
+    "algo, expected",
+    [
+        ("sac", {"loss_function": "l2"}),
+        ("sac_v1", {"loss_function": "l2", "paper_v1": True, "delay_qvalue": False}),
+        ("td3", {"loss_function": "l2", "policy_delay": 2, "relative_noise": True}),
+        ("ddpg", {"loss_function": "l2", "delay_actor": True}),
+    ],
+)
+def test_the_configs_set_the_papers_settings_explicitly(algo, expected):
+    from collectors.envs import inspect_env
+    from pipeline.builder import make_loss
+    from pipeline.config import compose
+
+    loss = make_loss(compose([f"algo={algo}"]), inspect_env("Pendulum-v1"))
+    for name, value in expected.items():
+        assert getattr(loss, name) == value, name
+    assert loss.value_estimator.gamma.item() == pytest.approx(0.99)
