@@ -19,7 +19,10 @@ from omegaconf.errors import OmegaConfBaseException
 
 from collectors.guard import NON_FINITE_MODES
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+#: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
+CONFIG_DIR = next(
+    d for d in (Path(__file__).resolve().parent / "configs", Path(__file__).resolve().parent.parent / "configs") if d.is_dir()
+)
 ALGOS = ("sac", "td3", "ddpg", "sac_v1")
 _SHARED = {"name", "lr", "gamma", "tau", "batch_size", "width", "depth", "loss_function"}
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
