@@ -32,10 +32,9 @@ _NOT_ELEMENTWISE = (nn.Softmax, nn.LogSoftmax, nn.Softmin, nn.Softmax2d, nn.GLU,
 class LinearChain:
     """An MLP (Linear layers between parameter-free ones) evaluated with plain matmuls.
 
-    E stacked critics go through one broadcast matmul per layer, without ``torch.vmap`` and
-    ``functional_call``: their dispatch was more than half of a SAC update's time at B=256 on
-    2 cores. ``of`` returns None for any other network, and the losses then take the general
-    path. The Linear weights are read from a params TensorDict, under the module's key prefix,
+    E stacked critics go through one broadcast matmul per layer, without the dispatch of
+    ``torch.vmap`` and ``functional_call`` (``docs/design.md``, *The matmul path*). ``of`` returns
+    None for any other network, and the losses then take the general path. The Linear weights are read from a params TensorDict, under the module's key prefix,
     once per params object: its leaves are updated in place (optimizer, target updates,
     ``load_state_dict``); the owning loss calls ``clear`` when ``.to()`` replaces them.
     """
@@ -80,7 +79,7 @@ class LinearChain:
 
         A stack runs in the transposed layout, hᵀ = W hᵀ + b over [E, features, B]: the weight's
         gradient, gᵀ h, then comes out as [E, out, in], where h Wᵀ's would be its transpose and
-        cost a copy of every weight per backward (12% of a critic's forward and backward here).
+        cost a copy of every weight per backward.
         """
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1)
         stacked = False  # x is [E, features, B]
@@ -113,11 +112,10 @@ def compiled_relu(x: Tensor) -> Tensor:
     the chains with frozen weights (``detach``: the critics in the actor term).
 
     Inductor (torch 2.14, CPU) saves the mask (h ≤ 0) of a ReLU whose output no weight
-    gradient needs as a bool tensor, and its generated float → bool store ran at 12 ns an
-    element here: 3.6 ms of an 11 ms compiled SAC update, against 0.1 ms in eager. Opaque, the
+    gradient needs as a bool tensor, through a slow generated float → bool store. Opaque, the
     output itself is saved and the mask never stored. Where the weights train, the output is
-    saved anyway and Inductor's own ReLU is cheaper than a Python op's dispatch: SAC at B=256,
-    one thread, 15.0 → 13.0 ms of CPU an update with this op for the frozen chains only.
+    saved anyway and Inductor's own ReLU is cheaper than a Python op's dispatch, so this op
+    serves the frozen chains only (``docs/design.md``, *The matmul path*).
     """
     return torch.relu(x)
 

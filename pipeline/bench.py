@@ -37,9 +37,9 @@ from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
 from collectors.envs import EnvError, inspect_env
-from losses import DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
+from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.cli import Parser, positive_int
-from pipeline.builder import paper_settings
+from pipeline.algos import ALGORITHMS, BENCHMARKED
 from pipeline.learner import Learner, build_loss
 from pipeline.simulator import simulate, simulate_together
 
@@ -72,31 +72,22 @@ def synthetic_batch(batch_size: int, device: torch.device) -> TensorDict:
     )
 
 
-#: "torchrl-sota" is TorchRL's loss stepped as TorchRL's sota-implementations step it (Adam
-#: without ``fused``, TorchRL's ``SoftUpdate``); "torchrl" is TorchRL's loss through our learner
-#: (fused Adam, foreach soft update), loss against loss.
-LOSSES = {
-    ("sac", "ours"): SACLoss,
-    ("sac", "torchrl"): trl.SACLoss,
-    ("td3", "ours"): TD3Loss,
-    ("td3", "torchrl"): trl.TD3Loss,
-    ("ddpg", "ours"): DDPGLoss,
-    ("ddpg", "torchrl"): trl.DDPGLoss,
-    ("sac", "torchrl-sota"): trl.SACLoss,
-    ("td3", "torchrl-sota"): trl.TD3Loss,
-    ("ddpg", "torchrl-sota"): trl.DDPGLoss,
-}
+#: TorchRL's losses, beside ours. "torchrl-sota" is TorchRL's loss stepped as TorchRL's
+#: sota-implementations step it (Adam without ``fused``, TorchRL's ``SoftUpdate``); "torchrl" is
+#: TorchRL's loss through our learner (fused Adam, foreach soft update), loss against loss.
+TORCHRL_LOSSES = {"sac": trl.SACLoss, "td3": trl.TD3Loss, "ddpg": trl.DDPGLoss}
 
 
 def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.device, width: int = 256) -> Learner:
     spec = Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
-    make_actor = make_tanh_normal_actor if algo == "sac" else make_deterministic_actor
+    make_actor = make_tanh_normal_actor if ALGORITHMS[algo].stochastic else make_deterministic_actor
     kwargs = {"gamma": 0.99, "action_spec": spec, "loss_function": "l2"}  # the papers' MSE, on both sides
     if not impl.startswith("torchrl"):
-        kwargs.update(paper_settings(algo), **({"policy_delay": 2} if algo == "td3" else {}))
+        kwargs.update(ALGORITHMS[algo].paper_settings, **({"policy_delay": 2} if algo == "td3" else {}))
     graphs = impl == "ours-cudagraphs"  # ours, compiled, its kernels replayed as CUDA graphs
+    cls = TORCHRL_LOSSES[algo] if impl.startswith("torchrl") else ALGORITHMS[algo].loss_class()
     loss = build_loss(
-        LOSSES[algo, "ours" if graphs else impl], make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width),
+        cls, make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width),
         **kwargs,
     )
     learner = Learner(loss, lr=3e-4, tau=0.005, device=device, compile=compiled, cuda_graphs=graphs,
@@ -618,9 +609,9 @@ def main(argv: list[str]) -> int:
     if parts - PARTS:
         parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")
     algos = args.algos.split(",")
-    unknown = [a for a in algos if (a, "ours") not in LOSSES]
+    unknown = [a for a in algos if a not in BENCHMARKED]
     if unknown:
-        parser.error(f"--algos: unknown algo {unknown[0]!r}; accepted: sac, td3, ddpg")
+        parser.error(f"--algos: unknown algo {unknown[0]!r}; accepted: {', '.join(BENCHMARKED)}")
     if parts - {"learner"}:  # every other part steps the env
         try:
             inspect_env(args.env)

@@ -13,14 +13,12 @@ from collectors.envs import EnvInfo
 from collectors.exploration import exploration_policy
 from collectors.guard import described
 from losses import (
-    DDPGLoss,
-    SACLoss,
-    TD3Loss,
     make_deterministic_actor,
     make_qvalue,
     make_tanh_normal_actor,
     make_value,
 )
+from pipeline.algos import ALGORITHMS
 from pipeline.config import ConfigError, TrainConfig, load_loss_class
 from pipeline.learner import Learner, build_loss
 
@@ -28,7 +26,8 @@ from pipeline.learner import Learner, build_loss
 def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     """Networks sized from the env; ``cfg.loss`` swaps in a custom LossModule class."""
     a = cfg.algo
-    stochastic = a.name in ("sac", "sac_v1")
+    algorithm = ALGORITHMS[a.name]
+    stochastic = algorithm.stochastic
     net = {"width": a.width, "depth": a.depth}
     act_dim = info.action_spec.shape[-1]
     if stochastic:
@@ -36,13 +35,10 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
     else:
         actor = make_deterministic_actor(info.obs_dim, info.action_spec, **net)
     qvalue = make_qvalue(info.obs_dim, act_dim, **net)
-    if cfg.loss:
-        cls = load_loss_class(cfg.loss)
-    else:
-        cls = {"sac": SACLoss, "sac_v1": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}[a.name]
-    value = make_value(info.obs_dim, **net) if a.name == "sac_v1" or _needs_value(cls) else None
+    cls = load_loss_class(cfg.loss) if cfg.loss else algorithm.loss_class()
+    value = make_value(info.obs_dim, **net) if algorithm.value_network or _needs_value(cls) else None
     kwargs = {"gamma": a.gamma, "action_spec": info.action_spec, "loss_function": a.loss_function}
-    kwargs.update(paper_settings(a.name) if not cfg.loss else {})
+    kwargs.update(algorithm.paper_settings if not cfg.loss else {})
     if stochastic:
         kwargs.update(
             num_qvalue_nets=a.num_qvalue_nets,
@@ -73,19 +69,6 @@ def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
         ) from None
 
 
-def paper_settings(algo: str) -> dict:
-    """Where the papers differ from TorchRL's defaults, the papers' choice, set explicitly: DDPG's
-    target actor (Lillicrap et al. 2015), TD3's in-loss policy delay and smoothing noise in
-    half-ranges (Fujimoto et al. 2018's code), SAC v1's critics on the whole batch and V's target
-    from the online critics and actor (Haarnoja et al. 2018)."""
-    return {
-        "sac": {},
-        "sac_v1": {"paper_v1": True, "delay_qvalue": False, "delay_actor": False},
-        "td3": {"relative_noise": True},
-        "ddpg": {"delay_actor": True},
-    }[algo]
-
-
 def _needs_value(cls: type) -> bool:
     """A loss that must have a state-value network V(s) beside its Q critic (TorchRL's IQLLoss):
     one is built. DDPG's ``value_network`` is its Q critic."""
@@ -109,7 +92,7 @@ def make_learner(cfg: TrainConfig, loss: LossModule) -> Learner:
 
 def make_worker_policy(cfg: TrainConfig, info: EnvInfo, learner: Learner) -> TensorDictModuleBase:
     """The exploration policy the workers run: a CPU copy of the actor, never the live one."""
-    stochastic = cfg.algo.name in ("sac", "sac_v1")
+    stochastic = ALGORITHMS[cfg.algo.name].stochastic
     actor = copy.deepcopy(learner.loss.actor_network)
     template = exploration_policy(
         actor, info.action_spec, stochastic, cfg.algo.exploration_noise, cfg.algo.ou_noise

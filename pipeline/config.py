@@ -18,23 +18,13 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from collectors.guard import NON_FINITE_MODES
+from pipeline.algos import ALGORITHMS, ALGOS
 
 #: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
 CONFIG_DIR = next(
     d for d in (Path(__file__).resolve().parent / "configs", Path(__file__).resolve().parent.parent / "configs") if d.is_dir()
 )
-ALGOS = ("sac", "td3", "ddpg", "sac_v1")
-_SHARED = {"name", "lr", "gamma", "tau", "batch_size", "width", "depth", "loss_function"}
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
-_SAC = _SHARED | {"num_qvalue_nets", "alpha_init", "fixed_alpha", "target_entropy"}
-#: The ``algo.*`` fields each family reads. The others belong to another family: DDPG is TD3 with
-#: one critic, no smoothing and an actor step every update, fixed; SAC explores by sampling.
-READS = {
-    "sac": _SAC,
-    "sac_v1": _SAC,
-    "td3": _SHARED | {"num_qvalue_nets", "policy_delay", "policy_noise", "noise_clip", "exploration_noise", "ou_noise"},
-    "ddpg": _SHARED | {"exploration_noise", "ou_noise"},
-}
 BACKENDS = ("process", "ray")
 
 
@@ -197,8 +187,8 @@ def _check_read(algo: str, overrides: list[str]) -> None:
     for o in overrides:
         key = o.partition("=")[0].lstrip("+~")
         name = key.removeprefix("algo.")
-        if name != key and name not in READS[algo] and name in AlgoConfig.__dataclass_fields__:
-            readers = ", ".join(a for a in ALGOS if name in READS[a])
+        if name != key and name not in ALGORITHMS[algo].reads and name in AlgoConfig.__dataclass_fields__:
+            readers = ", ".join(a for a in ALGOS if name in ALGORITHMS[a].reads)
             raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={readers})")
 
 
@@ -306,7 +296,7 @@ def validate(c: TrainConfig) -> None:
         _check_cuda(c.device)
     if c.loss:
         cls = load_loss_class(c.loss)
-        if a.name in ("sac", "sac_v1") and _deterministic(cls):
+        if ALGORITHMS[a.name].stochastic and _deterministic(cls):
             raise ConfigError(
                 f"loss: {cls.__name__} trains a deterministic policy, and algo={a.name} builds a stochastic "
                 f"(tanh-normal) one: add algo=td3 or algo=ddpg"

@@ -21,18 +21,18 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from pipeline.algos import BENCHMARKED
 from pipeline.cli import Parser
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
 
 log = logging.getLogger("offpolicy")
-ALGOS = ("sac", "td3", "ddpg")
 INTERRUPTED = (130, 143)  # Ctrl-C, SIGTERM
 
 
 def main(argv: list[str]) -> int:
     parser = Parser(prog="offpolicy learning", description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="", help="comma-separated; default: every env of configs/learning.yaml")
-    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--algos", default=",".join(BENCHMARKED))
     parser.add_argument("--seeds", type=_seeds, default=None, help="comma-separated; default: the file's seeds")
     parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
     parser.add_argument("--out", default="runs/learning")
@@ -45,8 +45,8 @@ def main(argv: list[str]) -> int:
     if unknown:
         parser.error(f"--envs {unknown} not in configs/learning.yaml")
     algos = args.algos.split(",")
-    if set(algos) - set(ALGOS):
-        parser.error(f"--algos: unknown algo {sorted(set(algos) - set(ALGOS))[0]!r}; accepted: {', '.join(ALGOS)}")
+    if set(algos) - set(BENCHMARKED):
+        parser.error(f"--algos: unknown algo {sorted(set(algos) - set(BENCHMARKED))[0]!r}; accepted: {', '.join(BENCHMARKED)}")
     seeds = args.seeds if args.seeds is not None else grid["seeds"]
     out = Path(args.out)
     if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
@@ -181,7 +181,7 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         "| env | algo | frames | seeds | final return, mean ± std | per seed | target | met | wall time per run |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), ALGOS.index(k[1])))
+    keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), BENCHMARKED.index(k[1])))
     for env, algo in keys:
         runs = [r for r in results if (r["env"], r["algo"]) == (env, algo)]
         finals = [r["final_return"] for r in runs]
@@ -227,7 +227,7 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         log.warning("no plots: matplotlib is missing (pip install -e '.[bench]')")
         return
     fig, ax = plt.subplots(figsize=(6, 4))
-    for algo in ALGOS:
+    for algo in BENCHMARKED:
         curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
         if not curves:
             continue

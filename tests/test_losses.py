@@ -30,7 +30,7 @@ from losses import (
     mlp,
 )
 from losses.sac import tanh_normal_rsample
-from pipeline.builder import paper_settings
+from pipeline.algos import ALGORITHMS
 from pipeline.learner import ForeachSoftUpdate, has_targets
 
 OBS, ACT, WIDTH = 3, 2, 32
@@ -391,7 +391,7 @@ def _build(kind: str, spec: Bounded | None = None, **kwargs):
     spec = box() if spec is None else spec
     torch.manual_seed(10)
     gamma = kwargs.pop("gamma", GAMMA)
-    kwargs = {"loss_function": "l2", **paper_settings(kind), **kwargs}
+    kwargs = {"loss_function": "l2", **ALGORITHMS[kind].paper_settings, **kwargs}
     if kind in ("sac", "sac_v1"):
         value = make_value(OBS, WIDTH) if kind == "sac_v1" else None
         actor = make_tanh_normal_actor(OBS, spec, WIDTH)
