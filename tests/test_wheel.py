@@ -15,8 +15,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _wheel(out: Path) -> Path:
+    """Built from a copy of the sources, so that setuptools' build/ never lands in the checkout."""
+    source = out / "source"
+    for name in ("pipeline", "collectors", "losses", "configs"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(ROOT), "-w", str(out)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(source), "-w", str(out)],
         check=True,
     )
     (wheel,) = out.glob("offpolicy-*.whl")
@@ -30,6 +36,7 @@ def test_the_wheel_holds_every_config(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_a_wheel_in_a_fresh_venv_trains_from_another_directory(tmp_path):
     """pip installs the wheel and its dependencies (torch's some GB) into a new venv; the venv
     is removed afterwards, whatever the outcome."""
