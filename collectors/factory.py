@@ -27,6 +27,15 @@ def make_collector(
 ):
     """``shape.workers`` spawned processes, each stepping ``shape.envs_per_worker`` batched envs.
 
+    Args:
+        env_id: the gymnasium id each worker makes its envs from.
+        policy: the exploration policy, a CPU copy the workers receive weights for.
+        replay_buffer: the shared buffer every worker extends itself.
+        shape: workers, envs per worker, frames per batch, sync, warm-up, seed, NaN policy.
+        fault_dir: where a crashing worker leaves its report for the learner.
+        timeout: seconds a weight push or a buffer write may take before the worker counts as hung.
+        pre_collect_hook: run in the worker before each batch (the rate limiter's gate).
+
     Iterating the collector yields once per batch handed to the loop (every worker's, when
     ``sync``). That alone does not bound collection: an async worker whose queue slot is taken
     collects and inserts again on every queue timeout, so ``pre_collect_hook`` (the rate

@@ -191,8 +191,12 @@ def _gather(tree: tuple, index: torch.Tensor, length: int | None) -> TensorDict:
 def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0) -> ReplayBuffer:
     """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
 
-    A write (an extend of one batch) takes milliseconds: a lock held past ``lock_timeout`` s
-    means a hung worker.
+    Args:
+        capacity: transitions kept; the oldest are overwritten past it.
+        batch_size: transitions per ``sample()`` (the learner's batch × ``replay.sample_ahead``).
+        scratch_dir: the folder of the memory-mapped storage, emptied first.
+        lock_timeout: seconds a write may hold the buffer's lock. A write (an extend of one
+            batch) takes milliseconds: a lock held longer means a hung worker.
 
     The scratch folder is the live storage of this process's run and starts empty; what
     persists is the copy in each checkpoint, which ``restore_buffer`` brings back on resume.

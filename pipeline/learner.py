@@ -73,6 +73,16 @@ class Learner:
     its own parameters (checked on the first batch), so this equals stepping each term alone.
     Parameters that got no gradient this step (TD3's actor between delayed updates) are skipped
     by Adam. Targets move when the actor moved: every step for SAC, every ``policy_delay`` for TD3.
+
+    Args:
+        loss: any TorchRL ``LossModule`` returning ``loss_*`` terms, ours or TorchRL's; its
+            ``actor_network`` is the policy the workers get.
+        lr: Adam's learning rate, for every parameter.
+        tau: the soft target update's θ⁻ ← (1 − τ) θ⁻ + τ θ.
+        device: where the loss and its batches live.
+        compile: ``torch.compile`` the loss's forward.
+        cuda_graphs: replay the compiled update's kernels as CUDA graphs (``compile`` and a GPU).
+        fused: Adam's fused implementation.
     """
 
     def __init__(

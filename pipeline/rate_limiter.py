@@ -45,6 +45,12 @@ class InsertGate:
     The state, [limit, claimed], lives in a small memory-mapped file so that the gate survives
     any pickling into spawned workers; claims take an ``flock``. Installed as the TorchRL
     collector's ``pre_collect_hook``. ``close()`` releases every waiting worker for shutdown.
+
+    Args:
+        path: the state file, created (or overwritten) here.
+        frames_per_batch: the frames each claim takes, one worker's batch.
+        limit: the frames the workers may claim in all, moved by the learner (``set_limit``).
+        claimed: the frames claimed already (a resumed run's).
     """
 
     #: A waiting worker looks again after 1 ms, then ever less often, up to every 20 ms: at UTD 1

@@ -152,7 +152,15 @@ def default_run_dir(cfg: TrainConfig) -> Path:
 
 def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one training job; returns the summary written to RUN_DIR/summary.json
-    (where the file has ``null`` for a figure never measured, the dict has NaN)."""
+    (where the file has ``null`` for a figure never measured, the dict has NaN).
+
+    Args:
+        cfg: the job, as ``pipeline.config.compose`` builds and validates it; ``cfg.resume`` names
+            a run folder to continue (its latest checkpoint that verifies), ``cfg.run_dir`` a new one.
+
+    Raises:
+        ConfigError: a setting or run folder that cannot start, before any worker starts.
+    """
     info = inspect_env(cfg.env)
     if cfg.collector.backend != "ray":
         _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
