@@ -1,7 +1,7 @@
 """The collectors as Ray actors (``collector.backend=ray``): TorchRL's ``RayCollector`` builds
 them, the learner drives them and extends its own replay buffer with what they return.
 
-TorchRL 0.14.1's ``RayCollector``, measured here, falls short in three ways, so only its actors
+TorchRL 0.14.1's ``RayCollector`` falls short in three ways, so only its actors
 are used and the loop over them is ours:
 
 - its iterators loop ``while collected_frames < total_frames``: with ``total_frames=-1`` (an

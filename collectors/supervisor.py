@@ -1,6 +1,6 @@
 """Telling which worker failed and why; bounded waits on the workers.
 
-TorchRL 0.14.1, measured here: a dead worker makes the collector's iterator raise a bare
+In TorchRL 0.14.1, a dead worker makes the collector's iterator raise a bare
 ``RuntimeError`` (and terminate the healthy workers), and ``update_policy_weights_`` to a dead
 worker waits for its acknowledgment forever. The learner turns both into a ``WorkerFailure``
 that names the worker and its original exception, then restarts the collector.

@@ -41,7 +41,8 @@ def _simulate_into(env_id: str, seconds: float, barrier, queue) -> None:
 
 def simulate_together(env_id: str, processes: int, seconds: float) -> float:
     """Total raw steps/s of ``processes`` simulators stepping at the same time: the most that
-    many workers could reach on this machine (on this VM two got 71% of one each)."""
+    many workers could reach on the machine: two simulators at once need not step twice as fast
+    as one, when the cores share caches or a hypervisor's time."""
     ctx = multiprocessing.get_context("spawn")
     barrier, queue = ctx.Barrier(processes), ctx.Queue()
     procs = [ctx.Process(target=_simulate_into, args=(env_id, seconds, barrier, queue), daemon=True) for _ in range(processes)]
