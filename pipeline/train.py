@@ -208,7 +208,12 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
                 f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
                 "or give a new run_dir"
             )
-        summary = _session(cfg, info, run_dir, resumed)
+        try:
+            summary = _session(cfg, info, run_dir, resumed)
+        except ConfigError:  # a loss that cannot be built from these settings: no run to keep
+            if created:
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
     failures = summary["worker_failures"]
     if created and summary["exit_code"] and failures and all(f["startup"] for f in failures) and not summary["frames"]:
         # Its workers never started: a folder with nothing to resume or evaluate is not kept.

@@ -54,12 +54,14 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("collector.workers=100", "collector.workers"),  # more than can start within batch_timeout_s
     ],
 )
-def test_bad_input_is_one_line_naming_the_field(override, field, capsys):
+def test_bad_input_is_one_line_naming_the_field(override, field, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the default run_dir is under the working directory
     assert main(["train", *override.split()]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert field in err
     assert not children()
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir()), "no run folder is left"
 
 
 def test_bad_input_exit_code_from_the_shell(tmp_path):
