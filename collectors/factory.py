@@ -12,7 +12,7 @@ from torchrl.data import ReplayBuffer
 
 from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
-from pipeline.buffer import WriteLockLost
+from collectors.errors import WriteLockLost
 
 
 def make_collector(

@@ -35,7 +35,7 @@ from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
 from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts  # noqa: E402
 from collectors.supervisor import WorkerFailure  # noqa: E402
-from pipeline.config import ConfigError  # noqa: E402
+from collectors.errors import ConfigError  # noqa: E402
 
 
 @contextlib.contextmanager

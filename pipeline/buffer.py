@@ -16,16 +16,10 @@ from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+from collectors.errors import WriteLockLost
+
 #: The keys whose non-finite values keep a transition out of the buffer.
 CHECKED_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
-
-
-class WriteLockLost(RuntimeError):
-    """The buffer's write lock is held by a process that died (or hangs) holding it."""
-
-    def __init__(self, message: str, pid: int):
-        super().__init__(message)
-        self.pid = pid
 
 
 class OwnedLock:

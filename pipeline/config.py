@@ -17,6 +17,7 @@ from typing import Any, Optional
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
 from pipeline.algos import ALGORITHMS, ALGOS
 
@@ -26,10 +27,6 @@ CONFIG_DIR = next(
 )
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 BACKENDS = ("process", "ray")
-
-
-class ConfigError(ValueError):
-    """A bad configuration value, reported as one line naming the field."""
 
 
 def doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING):
