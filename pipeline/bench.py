@@ -38,7 +38,7 @@ from torchrl.objectives import SoftUpdate
 
 from collectors.envs import EnvError, inspect_env
 from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
-from pipeline.cli import Parser, positive_int
+from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
 from pipeline.learner import Learner, build_loss
 from pipeline.simulator import simulate, simulate_together

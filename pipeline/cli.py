@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
 from pathlib import Path
 
+from pipeline.arguments import Parser, positive_int
 from pipeline.config import ConfigError, compose, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
@@ -19,13 +19,6 @@ USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides
 def _train_help() -> str:
     rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
     return "usage: offpolicy train [key=value ...]\n\nGroups: algo=sac|td3|ddpg|sac_v1\n\nFields:\n" + "\n".join(rows)
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse, with its errors in one line (it prints the usage before them)."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -110,16 +103,6 @@ def _eval(args: list[str]) -> int:
         return _fail(str(err))
     print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f} (checkpoint {checkpoint})")
     return 0
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pipeline.algos import BENCHMARKED
-from pipeline.cli import Parser
+from pipeline.arguments import Parser
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
 
 log = logging.getLogger("offpolicy")
