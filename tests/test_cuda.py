@@ -57,7 +57,7 @@ def test_ddpg_update_on_cuda_matches_the_cpu(impl):
     batch = synthetic_batch(256, torch.device("cpu"))
     for _ in range(3):
         out_cpu, out_gpu = cpu.update(batch), gpu.update(batch)  # the CPU batch moves to the GPU
-    assert {k for k in out_cpu.keys() if k.startswith("loss_")} == {"loss_actor", "loss_qvalue" if impl == "ours" else "loss_value"}
+    assert {k for k in out_cpu.keys() if k.startswith("loss_")} == {"loss_actor", "loss_value"}  # TorchRL's names, ours too
     for key in [k for k in out_cpu.keys() if k.startswith("loss_")]:
         torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-3, atol=1e-4)
     for p_cpu, p_gpu in zip(cpu.loss.parameters(), gpu.loss.parameters()):
@@ -99,7 +99,7 @@ def test_cuda_graph_updates_take_the_compiled_steps():
     seen = []
     for _ in range(6):  # cudagraph trees run a graph eagerly first, record it next, then replay it
         out_compiled, out_graphs = compiled.update(batch), graphs.update(batch)
-        seen.append((out_compiled["loss_qvalue"].clone(), out_graphs["loss_qvalue"].clone()))
+        seen.append((out_compiled["loss_value"].clone(), out_graphs["loss_value"].clone()))
     for expected, got in seen:
         torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
     for p_compiled, p_graphs in zip(compiled.loss.parameters(), graphs.loss.parameters()):
