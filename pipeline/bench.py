@@ -194,9 +194,9 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     learner idle and the rate limiter open.
 
     Against the simulator limit measured just before and just after (their mean), by wall
-    clock and by CPU time. This VM's hypervisor took up to a third of each core when both were
-    busy (``top``: 33% steal), which no code can win back: per CPU second, the ratio says what
-    the pipeline's own overhead costs, and ``worker_cpu_share`` how much CPU the workers got.
+    clock and by CPU time. On a virtual machine the hypervisor may take part of each core when
+    all are busy (``top``'s steal), which no code can win back: per CPU second, the ratio says
+    what the pipeline's own overhead costs, and ``worker_cpu_share`` how much CPU the workers got.
     """
     from collectors.envs import CollectionShape
     from collectors.factory import make_collector, shutdown_collector
