@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from torchrl.modules import MLP
 from torchrl.objectives import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
+from torchrl.objectives.value.functional import td0_return_estimate
 
 from losses.networks import StateAction
 
@@ -34,8 +35,8 @@ class LinearChain:
 
     E stacked critics go through one broadcast matmul per layer, without the dispatch of
     ``torch.vmap`` and ``functional_call`` (``docs/design.md``, *The matmul path*). ``of`` returns
-    None for any other network, and the losses then take the general path. The Linear weights are read from a params TensorDict, under the module's key prefix,
-    once per params object: its leaves are updated in place (optimizer, target updates,
+    None for any other network, and the losses then take the general path. The Linear weights
+    are read from a params TensorDict, under the module's key prefix, once per params object: its leaves are updated in place (optimizer, target updates,
     ``load_state_dict``); the owning loss calls ``clear`` when ``.to()`` replaces them.
     """
 
@@ -165,8 +166,6 @@ def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...]
     return layers
 
 
-
-
 def torchrl_out_keys(cls: type) -> list:
     """A TorchRL loss's class-level ``out_keys``. tensordict turns that list into a property at
     the class's first instance; a subclass instantiated first must hold its own list."""
@@ -242,14 +241,16 @@ class FastPath:
         estimator = self.value_estimator
         keys = estimator.tensor_keys
         reward = batch.get(("next", keys.reward))
-        terminated = batch.get(("next", keys.terminated), default=batch.get(("next", keys.done)))
+        terminated = batch.get(("next", keys.terminated), default=None)
+        if terminated is None:
+            terminated = batch.get(("next", keys.done))
         if estimator.gamma.device != reward.device:
             estimator.gamma = estimator.gamma.to(reward.device)
         gamma = estimator.gamma
         steps = batch.get(keys.steps_to_next_obs, default=None)
         if steps is not None:
             gamma = gamma ** steps.view_as(reward)
-        return (reward + gamma * (~terminated).to(reward.dtype) * next_value.unsqueeze(-1)).squeeze(-1)
+        return td0_return_estimate(gamma, next_value.unsqueeze(-1), reward, terminated).squeeze(-1)
 
     def reduce(self, loss: Tensor, batch: TensorDictBase) -> Tensor:
         """TorchRL's reduction: importance weights (``priority_weight``) and loss masks included."""
@@ -281,14 +282,13 @@ class FastPath:
                     f"{name}: key {unravel_key(('next', key))!r} has shape {tuple(nxt.shape)}, "
                     f"{unravel_key(key)!r} has {tuple(now.shape)}"
                 )
-        device = batch.get(self.action_key).device
+        given = batch.get(self.action_key)
         try:  # a trial action, on a forked generator: the first batch draws what TorchRL's would
-            with torch.no_grad(), torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            with torch.no_grad(), torch.random.fork_rng(devices=[given.device] if given.device.type == "cuda" else []):
                 action = self.policy_action(batch[:1].copy())
         except RuntimeError as err:
             shapes = ", ".join(f"{unravel_key(k)!r} of shape {tuple(batch.get(k).shape)}" for k in actor_keys)
             raise BatchError(f"{name}: {shapes} does not fit the actor network ({str(err).splitlines()[0]})") from None
-        given = batch.get(self.action_key)
         if given.shape[-1] != action.shape[-1]:
             raise BatchError(
                 f"{name}: key {self.action_key!r} has size {given.shape[-1]} in its last dim, "

@@ -139,15 +139,11 @@ class SACLoss(FastPath, TorchRLSACLoss):
             self._head = LinearChain.of(net.module, ("module", "0", "module"), len(net.in_keys))
         if self._head is not None:
             kwargs = self.actor_network.module[1].distribution_kwargs
-            low, high = (torch.as_tensor(kwargs.get(k, v), dtype=torch.get_default_dtype()) for k, v in (("low", -1.0), ("high", 1.0)))
-            # not in the state_dict: a checkpoint of ours loads into TorchRL's SACLoss, and back
-            self.register_buffer("_tanh_low", low.clone().to(self.log_alpha.device), persistent=False)
-            self.register_buffer("_tanh_high", high.clone().to(self.log_alpha.device), persistent=False)
-
-    @property
-    def alpha(self) -> Tensor:
-        """The temperature α, detached (TorchRL's ``_alpha``)."""
-        return self._alpha
+            # TanhNormal's own defaults where the actor gives no bounds; not in the state_dict, so
+            # that a checkpoint of ours loads into TorchRL's SACLoss, and back
+            for name, key, default in (("_tanh_low", "low", -1.0), ("_tanh_high", "high", 1.0)):
+                bound = torch.as_tensor(kwargs.get(key, default), dtype=torch.get_default_dtype())
+                self.register_buffer(name, bound.clone().to(self.log_alpha.device), persistent=False)
 
     def sample(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
         """a ~ π(·|s), reparameterized, with log π(a|s): on matmuls for an MLP (loc, scale)
@@ -208,7 +204,4 @@ class SACLoss(FastPath, TorchRLSACLoss):
         )
         q = td_q.get(self.tensor_keys.state_action_value).squeeze(-1)
         loss_qvalue = distance_loss(q, q_target.expand_as(q), loss_function=self.loss_function).sum(0)
-        loss_qvalue = self._reduce_loss(
-            loss_qvalue, tensordict=tensordict, weights=self._maybe_get_priority_weight(tensordict)
-        )
-        return loss_qvalue, {"td_error": (q - q_target).detach().abs().max(0).values}
+        return self.reduce(loss_qvalue, tensordict), {"td_error": (q - q_target).detach().abs().max(0).values}

@@ -208,22 +208,7 @@ class Learner:
             if "." not in name and name not in own and hasattr(self.loss, name) and getattr(self.loss, name) is None:
                 delattr(self.loss, name)
                 self.loss.register_buffer(name, value.to(self.device))
-        own, saved = set(self.loss.state_dict()), set(state["loss"])
-        if own != saved:
-            names = [f"{what} {', '.join(sorted(keys)[:3])}" for what, keys in (("lacks", own - saved), ("has extra", saved - own)) if keys]
-            raise ConfigError(
-                f"checkpoint: its loss state does not fit this {type(self.loss).__name__} (it {'; it '.join(names)}): "
-                "it was written by another loss or offpolicy version; start a new run"
-            )
-        # TensorDictParams' load copies a tensor of another shape by broadcasting it, silently
-        current = self.loss.state_dict()
-        for name in sorted(saved):
-            value = state["loss"][name]
-            if isinstance(value, torch.Tensor) and value.shape != current[name].shape:
-                raise ConfigError(
-                    f"checkpoint: its {name} has shape {tuple(value.shape)}, this {type(self.loss).__name__}'s "
-                    f"{tuple(current[name].shape)}: it was written for other network sizes; start a new run"
-                )
+        self._check_fits(state["loss"])
         try:
             self.loss.load_state_dict(state["loss"])
             self.optimizer.load_state_dict(state["optimizer"])
@@ -232,6 +217,25 @@ class Learner:
         self.updates = state["updates"]
         self.version = state["version"]
         self._actor_term_seen = state["actor_term_seen"]
+
+    def _check_fits(self, saved: dict) -> None:
+        """The saved loss state has this loss's names and shapes, or the resume stops in one line
+        (TensorDictParams' load would broadcast a tensor of another shape, silently)."""
+        name = type(self.loss).__name__
+        current = self.loss.state_dict()
+        lacks, extra = sorted(current.keys() - saved.keys()), sorted(saved.keys() - current.keys())
+        if lacks or extra:
+            differ = "; it ".join(f"{what} {', '.join(keys[:3])}" for what, keys in (("lacks", lacks), ("has extra", extra)) if keys)
+            raise ConfigError(
+                f"checkpoint: its loss state does not fit this {name} (it {differ}): it was written by "
+                "another loss or offpolicy version; start a new run"
+            )
+        for key, value in sorted(saved.items()):
+            if isinstance(value, torch.Tensor) and value.shape != current[key].shape:
+                raise ConfigError(
+                    f"checkpoint: its {key} has shape {tuple(value.shape)}, this {name}'s "
+                    f"{tuple(current[key].shape)}: it was written for other network sizes; start a new run"
+                )
 
 
 def policy_lag(frames: TensorDictBase, version: int) -> float:
