@@ -51,7 +51,8 @@ class WorkerSpec:
 @dataclass(frozen=True)
 class CollectionShape:
     """What the workers of any backend collect: how many, over how many envs each, in batches of
-    ``frames_per_batch`` per worker, with ``init_random_frames`` uniform ones first."""
+    ``frames_per_batch`` per worker, with ``init_random_frames`` uniform ones first; transitions
+    of ``n_step`` steps, discounted by ``gamma``."""
 
     workers: int
     envs_per_worker: int
@@ -62,6 +63,8 @@ class CollectionShape:
     non_finite: str = "stop"
     nice: int = 0
     share_model: bool = True
+    n_step: int = 1
+    gamma: float = 1.0
 
 
 def make_env(

@@ -11,6 +11,7 @@ from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 
 from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts
+from collectors.nstep import NStepReturns
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from collectors.errors import WriteLockLost
 
@@ -42,7 +43,8 @@ def make_collector(
     limiter's gate, run in the worker before each batch) is what holds the workers back.
     ``policy`` must be a CPU copy of the trained actor; its weights move only through
     ``update_policy_weights_``, a shared-memory copy whose acknowledgments wait ``timeout`` s at
-    most. Each worker's envs report faults into ``fault_dir``.
+    most. Each worker's envs report faults into ``fault_dir``. With ``shape.n_step`` > 1 each
+    worker turns its rollouts into n-step transitions itself (``NStepReturns``, its own copy).
     """
     env_fns = [
         env_factory(
@@ -62,6 +64,7 @@ def make_collector(
         total_frames=-1,
         init_random_frames=shape.init_random_frames,
         replay_buffer=replay_buffer,
+        postproc=NStepReturns(shape.n_step, shape.gamma, held=replay_buffer.held) if shape.n_step > 1 else None,
         device=None,  # everything is on CPU already; "cpu" casts every step's TensorDict (1 env: 18% of a worker)
         pre_collect_hook=pre_collect_hook,
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},

@@ -34,6 +34,7 @@ from torchrl.collectors import Collector  # noqa: E402
 from torchrl.collectors.distributed import RayCollector  # noqa: E402
 
 from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts  # noqa: E402
+from collectors.nstep import NStepReturns  # noqa: E402
 from collectors.supervisor import WorkerFailure  # noqa: E402
 from collectors.errors import ConfigError  # noqa: E402
 
@@ -97,7 +98,8 @@ class RayWorkers:
     """``workers`` actors, each a TorchRL ``Collector`` over ``envs_per_worker`` envs.
 
     ``batches()`` yields once per batch it has inserted into ``replay_buffer``: one actor's at a
-    time, or every actor's together when ``sync``.
+    time, or every actor's together when ``sync``. With ``shape.n_step`` > 1 the learner turns
+    each actor's batches into n-step transitions, one ``NStepReturns`` per actor.
     """
 
     def __init__(
@@ -130,6 +132,10 @@ class RayWorkers:
         self.actors = list(self.collector.remote_collectors)
         self._seed(shape.seed)
         self.pending: dict = {}  # the ref of each batch in flight -> (its worker, when it was asked for)
+        self.windows = [
+            NStepReturns(shape.n_step, shape.gamma, held=replay_buffer.held) if shape.n_step > 1 else None
+            for _ in range(shape.workers)
+        ]
 
     def _seed(self, seed: int) -> None:
         """``RayCollector.set_seed``, each actor seeded after the previous one, as TorchRL does,
@@ -145,11 +151,9 @@ class RayWorkers:
             self._ask()
             if not self.pending:
                 return  # the gate admits no more: total_frames reached
-            if self.sync:
-                for batch in self._wait(len(self.pending)):
-                    self.replay_buffer.extend(batch)
-            else:
-                self.replay_buffer.extend(self._wait(1)[0])
+            for worker, batch in self._wait(len(self.pending) if self.sync else 1):
+                windows = self.windows[worker]
+                self.replay_buffer.extend(batch if windows is None else windows(batch))
             yield
 
     def _ask(self) -> None:
@@ -169,12 +173,13 @@ class RayWorkers:
             raise WorkerFailure(late, f"delivered no batch within {self.batch_timeout:g} s")
         return [self._get(ref) for ref in ready]
 
-    def _get(self, ref):
+    def _get(self, ref) -> tuple:
+        """(the worker, its batch)."""
         worker, _ = self.pending.pop(ref)
         batch = self._fetch(worker, ref)
         if isinstance(batch, dict):  # the env (or the policy) raised inside the actor
             raise WorkerFailure(worker, "raised", batch)
-        return batch
+        return worker, batch
 
     def _fetch(self, worker: int, ref):
         """The value of a ref ``ray.wait`` found ready: at once, or the actor's death."""

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, ReplayBuffer
+from torchrl.data import LazyMemmapStorage, ReplayBuffer, TensorDictPrioritizedReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from collectors.errors import WriteLockLost
+from collectors.nstep import episode_ends
 
 #: The keys whose non-finite values keep a transition out of the buffer.
 CHECKED_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
@@ -85,10 +86,13 @@ class FrameReplayBuffer(ReplayBuffer):
 
     Transitions with a non-finite observation, action or reward never enter: they are dropped
     and counted (``collector.non_finite=drop``; under the default, a worker stops first).
+    Frames an n-step window holds back are counted in ``held``.
     """
 
-    def __init__(self, *args, lock_timeout: float = 5.0, **kwargs):
+    def __init__(self, *args, lock_timeout: float = 5.0, n_step: int = 1, **kwargs):
+        self.n_step = n_step  # the steps its transitions span, for the checkpoint's schema
         self.dropped = multiprocessing.Value("q", 0)
+        self.held = multiprocessing.Value("q", 0)
         self.lock_timeout = lock_timeout
         super().__init__(*args, **kwargs)
 
@@ -99,8 +103,9 @@ class FrameReplayBuffer(ReplayBuffer):
 
     @property
     def frames_seen(self) -> int:
-        """Frames the workers handed over: those written plus those dropped."""
-        return self.write_count + self.dropped.value
+        """Frames the workers collected: those written, those dropped, and those an n-step
+        window holds back (or held when its worker stopped)."""
+        return self.write_count + self.dropped.value + self.held.value
 
     def share(self, shared: bool = True):
         super().share(shared)
@@ -111,6 +116,12 @@ class FrameReplayBuffer(ReplayBuffer):
     def extend(self, data, *args, **kwargs):
         if isinstance(data, LazyStackedTensorDict):
             data = data.contiguous()
+        if self.n_step > 1 and "steps_to_next_obs" not in data.keys():
+            # TorchRL lays a shared storage out from a probe of the env, which no postproc sees:
+            # a key missing there is dropped from every worker's write, silently.
+            data.set("steps_to_next_obs", torch.ones(data.shape, dtype=torch.long))
+        if not data.batch_size.numel():  # an n-step window's first, short rollout
+            return torch.zeros(0, dtype=torch.long)
         data = data.reshape(-1) if data.ndim > 1 else data
         finite = torch.ones(data.shape, dtype=torch.bool)
         for key in CHECKED_KEYS:
@@ -120,9 +131,21 @@ class FrameReplayBuffer(ReplayBuffer):
             with self.dropped.get_lock():
                 self.dropped.value += int((~finite).sum())
             data = data[finite]
-            if not data.numel():
+            if not data.batch_size.numel():
                 return torch.zeros(0, dtype=torch.long)
         return super().extend(data, *args, **kwargs)
+
+
+class PrioritizedFrameReplayBuffer(FrameReplayBuffer, TensorDictPrioritizedReplayBuffer):
+    """The frame buffer with prioritized sampling, TorchRL's ``sync=False`` layout.
+
+    The workers write as into the uniform buffer (TorchRL gives their copies a uniform sampler);
+    the learner owns the sum-tree, and before each sample marks the slots written since the
+    last one (from the storage's write count, wrapping around a full buffer) with the largest
+    priority seen. Samples carry ``index`` and ``priority_weight``, (pᵢ / min p)^−β; after an
+    update ``update_tensordict_priority(batch)`` sets each sampled slot's priority to its
+    ``td_error``.
+    """
 
 
 class PlainViewMemmapStorage(LazyMemmapStorage):
@@ -182,8 +205,12 @@ def _gather(tree: tuple, index: torch.Tensor, length: int | None) -> TensorDict:
     )
 
 
-def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0) -> ReplayBuffer:
-    """Uniform replay over ``capacity`` transitions stored on disk in ``scratch_dir``.
+def make_replay_buffer(
+    capacity: int, batch_size: int, scratch_dir: Path, lock_timeout: float = 5.0, n_step: int = 1,
+    priorities: dict | None = None,
+) -> FrameReplayBuffer:
+    """Replay over ``capacity`` transitions stored on disk in ``scratch_dir``: uniform, or
+    prioritized when ``priorities`` gives its ``alpha``, ``beta`` and ``eps``.
 
     Args:
         capacity: transitions kept; the oldest are overwritten past it.
@@ -191,19 +218,22 @@ def make_replay_buffer(capacity: int, batch_size: int, scratch_dir: Path, lock_t
         scratch_dir: the folder of the memory-mapped storage, emptied first.
         lock_timeout: seconds a write may hold the buffer's lock. A write (an extend of one
             batch) takes milliseconds: a lock held longer means a hung worker.
+        n_step: the steps its transitions span (``NStepReturns`` makes them in the workers).
+        priorities: ``PrioritizedSampler``'s ``alpha``, ``beta`` and ``eps``; None: uniform.
 
     The scratch folder is the live storage of this process's run and starts empty; what
     persists is the copy in each checkpoint, which ``restore_buffer`` brings back on resume.
     """
     shutil.rmtree(scratch_dir, ignore_errors=True)
     scratch_dir.mkdir(parents=True)
-    return FrameReplayBuffer(
-        storage=PlainViewMemmapStorage(capacity, scratch_dir=str(scratch_dir)),
-        sampler=RandomSampler(),
-        batch_size=batch_size,
-        shared=True,
-        lock_timeout=lock_timeout,
-    )
+    storage = PlainViewMemmapStorage(capacity, scratch_dir=str(scratch_dir))
+    if priorities is not None:
+        return PrioritizedFrameReplayBuffer(
+            storage=storage, batch_size=batch_size, shared=True, lock_timeout=lock_timeout, n_step=n_step, sync=False,
+            **priorities,
+        )
+    return FrameReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size, shared=True,
+                             lock_timeout=lock_timeout, n_step=n_step)
 
 
 class BatchesAhead:
@@ -233,6 +263,14 @@ class BatchesAhead:
         return self._ahead.pop()
 
 
+def anneal_beta(replay_buffer: ReplayBuffer, beta: float, progress: float) -> None:
+    """The importance weights' exponent, from ``beta`` at the start to 1 at the run's end
+    (``progress`` 0 → 1), as Schaul et al. (2016) anneal it; nothing for a uniform buffer."""
+    sampler = getattr(replay_buffer, "_prioritized_sampler", None)
+    if sampler is not None:
+        sampler.beta = beta + (1.0 - beta) * min(1.0, progress)
+
+
 def written_since(replay_buffer: FrameReplayBuffer, start: int) -> tuple[TensorDictBase | None, int]:
     """The frames written from write count ``start`` on (at most a buffer's worth; None if none),
     and the write count they end at.
@@ -250,5 +288,4 @@ def written_since(replay_buffer: FrameReplayBuffer, start: int) -> tuple[TensorD
 
 def episode_returns(frames) -> list[float]:
     """Returns of the episodes that ended among ``frames``."""
-    done = frames.get(("next", "done")).squeeze(-1)
-    return frames.get(("next", "episode_reward")).squeeze(-1)[done].tolist()
+    return frames.get(("next", "episode_reward")).squeeze(-1)[episode_ends(frames)].tolist()

@@ -42,6 +42,7 @@ DTYPES = {str(d).removeprefix("torch."): d for d in (
     torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,
 )}
 _LEAF_FILE = re.compile(r"buffer/leaf-\d+\.bin")
+PRIORITIES = "buffer/priorities.bin"
 _CHUNK = 1 << 22
 log = logging.getLogger(__name__)
 
@@ -124,7 +125,14 @@ def _buffer_files(out: _HashedWriter, replay_buffer: ReplayBuffer) -> None:
         leaves.append({"key": list(key) if isinstance(key, tuple) else [key], "file": name,
                        "dtype": str(rows.dtype).removeprefix("torch."), "shape": list(rows.shape[1:])})
     meta = {"len": length, "capacity": storage.max_size, "cursor": int(replay_buffer._writer._cursor), "write_count": int(replay_buffer.write_count),
-            "leaves": leaves}
+            "n_step": replay_buffer.n_step, "leaves": leaves}
+    sampler = getattr(replay_buffer, "_prioritized_sampler", None)
+    if sampler is not None:
+        replay_buffer._catch_up_prioritized_sampler()  # the frames written since the last sample
+        tree = torch.as_tensor(sampler._sum_tree[torch.arange(length)], dtype=torch.float64)
+        out.write(PRIORITIES, [tree.numpy().data])
+        top = sampler._max_priority[0]
+        meta["priorities"] = {"max": None if top is None else float(top), "marked": replay_buffer._prioritized_sampler_write_count}
     out.write(BUFFER_META, [json.dumps(meta, indent=1).encode()])
 
 
@@ -224,7 +232,7 @@ def _manifest(path: Path) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or not isinstance(files, dict):
         raise CheckpointError(f"{MANIFEST} is not a format-{FORMAT} manifest")
     for name, entry in files.items():
-        if name != STATE and name != BUFFER_META and not _LEAF_FILE.fullmatch(name):
+        if name not in (STATE, BUFFER_META, PRIORITIES) and not _LEAF_FILE.fullmatch(name):
             raise UnsafeCheckpoint(f"checkpoint {path}: {MANIFEST} lists {name!r}, a file offpolicy does not write: "
                                    "the run folder is refused, nothing in it is loaded")
         if not (isinstance(entry, dict) and isinstance(entry.get("size"), int) and isinstance(entry.get("sha256"), str)):
@@ -283,6 +291,19 @@ def _buffer_schema(path: Path, files: dict) -> dict:
                 raise ValueError(f"bad leaf {leaf}")
             if files[leaf["file"]]["size"] != length * math.prod(shape) * dtype.itemsize:
                 raise ValueError(f"{leaf['file']} does not hold {length} rows of {shape} {leaf['dtype']}")
+        if not (isinstance(meta.get("n_step", 1), int) and meta.get("n_step", 1) >= 1):
+            raise ValueError("bad n_step")
+        priorities = meta.get("priorities")
+        if priorities is not None:
+            top, marked = priorities["max"], priorities["marked"]
+            if PRIORITIES not in files or files[PRIORITIES]["size"] != 8 * length or not (
+                isinstance(marked, int) and 0 <= marked <= written
+                and (top is None or isinstance(top, (int, float)) and 0 <= top < math.inf)
+            ):
+                raise ValueError("bad priorities")
+            tree = np.fromfile(path / PRIORITIES, dtype=np.float64)
+            if not (np.isfinite(tree).all() and (tree >= 0).all()):
+                raise ValueError(f"{PRIORITIES} holds negative or non-finite priorities")
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{BUFFER_META} is not a buffer schema ({type(err).__name__}: {err})") from None
     return meta
@@ -303,6 +324,15 @@ def restore_buffer(checkpoint: Checkpoint, replay_buffer: ReplayBuffer) -> None:
     replay_buffer.storage.set(torch.arange(length), rows)
     replay_buffer._writer._cursor = meta["cursor"]
     replay_buffer._writer._write_count = meta["write_count"]
+    sampler = getattr(replay_buffer, "_prioritized_sampler", None)
+    if sampler is not None and "priorities" in meta:
+        tree = torch.from_numpy(np.fromfile(checkpoint.path / PRIORITIES, dtype=np.float64))
+        slots = torch.nonzero(tree > 0).squeeze(-1)  # a slot never marked stays out of both trees
+        sampler._sum_tree[slots] = tree[slots].float()
+        sampler._min_tree[slots] = tree[slots].float()
+        top = meta["priorities"]["max"]
+        sampler._max_priority = (None, None) if top is None else (torch.tensor(top), None)
+        replay_buffer._prioritized_sampler_write_count = meta["priorities"]["marked"]
 
 
 def _fsync_dir(path: Path) -> None:

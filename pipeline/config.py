@@ -84,6 +84,14 @@ class ReplayConfig:
         "batches the learner's one sample of the buffer gathers, handed out in turn (each still uniform "
         "over the buffer; a gather per batch cost 4× the CPU here)", 8
     )
+    n_step: int = doc(
+        "steps each stored transition spans: the discounted rewards of up to n steps, then the "
+        "observation n steps on (fewer where the episode ends), bootstrapped with gamma^k", 1
+    )
+    prioritized: bool = doc("prioritized replay (Schaul et al. 2016): sample in proportion to (|td_error| + eps)^alpha", False)
+    alpha: float = doc("prioritized replay: how much the priorities count (0: uniform)", 0.6)
+    beta: float = doc("prioritized replay: the importance weights' exponent at the start, annealed to 1 at total_frames", 0.4)
+    eps: float = doc("prioritized replay: added to every |td_error|, so that no transition has priority 0", 1e-6)
 
 
 @dataclass
@@ -270,6 +278,14 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(f"collector.max_worker_restarts: must be >= 0, got {c.collector.max_worker_restarts}")
     if not 0 <= c.seed < 2**31:  # numpy takes < 2**32; the workers' and evaluation's seeds add offsets
         raise ConfigError(f"seed: must be in [0, 2**31), got {c.seed}")
+    if c.replay.n_step < 1:
+        raise ConfigError(f"replay.n_step: must be >= 1, got {c.replay.n_step}")
+    if not 0 <= c.replay.alpha < float("inf"):
+        raise ConfigError(f"replay.alpha: must be >= 0 and finite, got {c.replay.alpha}")
+    if not 0 <= c.replay.beta <= 1:
+        raise ConfigError(f"replay.beta: must be in [0, 1], got {c.replay.beta}")
+    if not 0 < c.replay.eps < float("inf"):
+        raise ConfigError(f"replay.eps: must be > 0 and finite, got {c.replay.eps}")
     if c.init_random_frames < 0:
         raise ConfigError(f"init_random_frames: must be >= 0, got {c.init_random_frames}")
     if a.batch_size > c.replay.capacity:

@@ -238,6 +238,22 @@ class Learner:
                 )
 
 
+def check_writes_priority(loss: LossModule, batch: TensorDictBase) -> None:
+    """Prioritized replay reads each sampled transition's ``td_error`` (TorchRL's priority key)
+    off the batch after the loss: a loss that writes none would leave every priority at its
+    first value, silently. One forward on ``batch`` tells, before any worker starts."""
+    key = getattr(getattr(loss, "tensor_keys", None), "priority", "td_error")
+    trial = batch.clone().to(next(loss.parameters()).device)
+    with torch.random.fork_rng(devices=[]):
+        try:
+            loss(trial)
+        except Exception as err:
+            raise ConfigError(f"loss: {type(loss).__name__} failed on a trial batch ({described(err)})") from None
+    if key not in trial.keys(include_nested=True):
+        raise ConfigError(f"replay.prioritized: {type(loss).__name__} writes no {key!r} into its batch, "
+                          "so the priorities would never change; use a loss that does, or replay.prioritized=false")
+
+
 def policy_lag(frames: TensorDictBase, version: int) -> float:
     """How many publications behind the learner the policies that acted in ``frames`` were, on
     average: for fresh frames, the workers' staleness; for a sampled batch, the data's age."""

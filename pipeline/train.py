@@ -38,12 +38,12 @@ from tqdm import tqdm
 from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
 from collectors.factory import START_CPU_S, ProcessWorkers, make_collector, startup_estimate_s
 from collectors.supervisor import WorkerFailure, started
-from pipeline.buffer import BatchesAhead, WriteLockLost, episode_returns, make_replay_buffer, written_since
+from pipeline.buffer import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
-from pipeline.learner import policy_lag
+from pipeline.learner import check_writes_priority, policy_lag
 from pipeline.rate_limiter import InsertGate, SamplesPerInsert
 from pipeline.threads import ThreadTuner
 
@@ -197,10 +197,7 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             resumed = Checkpointer(run_dir / "checkpoints").load_latest()
         except (FileNotFoundError, UnsafeCheckpoint) as err:
             raise ConfigError(f"resume: {err}") from None
-        saved = resumed.buffer["capacity"] if resumed.buffer else cfg.replay.capacity
-        if saved != cfg.replay.capacity:
-            raise ConfigError(f"replay.capacity: the run's buffer holds {saved} frames at most; resume keeps it "
-                              f"(got {cfg.replay.capacity})")
+        _check_buffer_fits(resumed.buffer, cfg.replay)
     created = not run_dir.exists()
     with _claim(run_dir):
         if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
@@ -220,6 +217,33 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
         shutil.rmtree(run_dir, ignore_errors=True)
         summary["run_dir"] = summary["checkpoint"] = None
     return summary
+
+
+def probe_batch(env_id: str, frames: int = 4):
+    """A few transitions of random actions, shaped as the workers store them; the run's random
+    streams are left as they were."""
+    env = make_env(env_id)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            return env.rollout(frames, break_when_any_done=False)
+    finally:
+        env.close()
+
+
+def _check_buffer_fits(saved: dict | None, replay) -> None:
+    """A resume keeps the buffer's layout: its capacity, the steps its transitions span, and
+    whether it holds priorities."""
+    if saved is None:  # stopped before its first batch: nothing stored yet
+        return
+    if saved["capacity"] != replay.capacity:
+        raise ConfigError(f"replay.capacity: the run's buffer holds {saved['capacity']} frames at most; resume keeps it "
+                          f"(got {replay.capacity})")
+    if saved.get("n_step", 1) != replay.n_step:
+        raise ConfigError(f"replay.n_step: the run's transitions span {saved.get('n_step', 1)} steps; resume keeps it "
+                          f"(got {replay.n_step})")
+    if ("priorities" in saved) != replay.prioritized:
+        raise ConfigError(f"replay.prioritized: the run's buffer is {'prioritized' if 'priorities' in saved else 'uniform'}; "
+                          f"resume keeps it (got {str(replay.prioritized).lower()})")
 
 
 @contextlib.contextmanager
@@ -245,11 +269,26 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
 
     learner = make_learner(cfg, make_loss(cfg, info))
     policy = make_worker_policy(cfg, info, learner)
+    replay = cfg.replay
     replay_buffer = make_replay_buffer(
-        cfg.replay.capacity, cfg.algo.batch_size * cfg.replay.sample_ahead, run_dir / "buffer",
-        lock_timeout=cfg.collector.timeout_s,
+        replay.capacity, cfg.algo.batch_size * replay.sample_ahead, run_dir / "buffer",
+        lock_timeout=cfg.collector.timeout_s, n_step=replay.n_step,
+        priorities=dict(alpha=replay.alpha, beta=replay.beta, eps=replay.eps) if replay.prioritized else None,
     )
-    sample = BatchesAhead(replay_buffer, cfg.algo.batch_size, learner.device)
+    if replay.prioritized:
+        check_writes_priority(learner.loss, probe_batch(cfg.env))
+    batches = BatchesAhead(replay_buffer, cfg.algo.batch_size, learner.device)
+
+    def sample():
+        anneal_beta(replay_buffer, replay.beta, progress.frames / cfg.total_frames)
+        return batches()
+
+    def train_on(batch, on_buffer=lambda fn: fn()):
+        """One update; with prioritized replay, the batch's slots then take its td_error."""
+        meter.add(tuner.run(learner.update, batch))
+        if replay.prioritized:
+            on_buffer(partial(replay_buffer.update_tensordict_priority, batch))
+
     checkpointer = Checkpointer(run_dir / "checkpoints")
     progress = Progress()
     lost_on_resume = 0
@@ -292,6 +331,8 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
             non_finite=cfg.collector.non_finite,
             nice=cfg.collector.nice,
             share_model=cfg.collector.share_model,
+            n_step=replay.n_step,
+            gamma=cfg.algo.gamma,
         )
         if cfg.collector.backend == "ray":
             from collectors.ray_workers import RayWorkers
@@ -346,7 +387,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
             # hold the workers back until they are done, and no batch would come to do them.
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
                 with stop.deferred():
-                    meter.add(tuner.run(learner.update, sample()))
+                    train_on(sample())
             gate.set_limit(limiter.insert_limit(learner.updates, tolerance, frame_cap))
             while progress.frames < cfg.total_frames and not all_in():
                 try:
@@ -365,7 +406,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
                                 learning_start = (time.monotonic(), learner.updates)
                             with stop.deferred():
                                 batch = workers.on_buffer(sample)
-                                meter.add(tuner.run(learner.update, batch))
+                                train_on(batch, workers.on_buffer)
                                 if learner.updates % cfg.publish_every == 0:
                                     pushed = time.perf_counter()
                                     workers.push(learner.publish(policy))
@@ -445,7 +486,7 @@ def _session(cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint
         progress.frames = replay_buffer.frames_seen - inserted_before
         if exit_code == 0 and not stop.code:  # frames the loop never saw yielded still owe updates
             for _ in range(limiter.updates_due(progress.frames, learner.updates)):
-                meter.add(tuner.run(learner.update, sample()))
+                train_on(sample())
             progress.updates = learner.updates
         progress.wall_time_s = wall_before + time.monotonic() - start
         if exit_code == 0 and not stop.code and progress.last_eval_frames != progress.frames:

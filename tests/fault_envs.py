@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
 
@@ -67,3 +68,37 @@ class StartupFaultPendulum(PendulumEnv):
 
 
 gym.register("StartupFaultPendulum-v0", entry_point=StartupFaultPendulum, max_episode_steps=200)
+
+
+class Counter(gym.Env):
+    """Known rewards for the n-step tests: the observation is (step t, episode parity), the
+    reward at step t is 1 + t. Even episodes terminate after ``TERMINATE_AFTER`` steps, odd
+    ones run into the time limit (truncation after ``TIME_LIMIT`` steps). ``FAULT_STEP`` (with
+    ``FAULT_ONCE``) makes one env raise at that step of its life, mid-episode."""
+
+    TERMINATE_AFTER, TIME_LIMIT = 7, 10
+    observation_space = gym.spaces.Box(-1e3, 1e3, (2,), dtype=np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+
+    def __init__(self):
+        self.episodes, self.t, self.lived = -1, 0, 0
+        self.at_step = int(os.environ.get("FAULT_STEP", "0"))
+
+    def _obs(self):
+        return np.array([self.t, self.episodes % 2], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episodes, self.t = self.episodes + 1, 0
+        return self._obs(), {}
+
+    def step(self, action):
+        reward = 1.0 + self.t
+        self.t, self.lived = self.t + 1, self.lived + 1
+        if self.at_step and self.lived == self.at_step and FaultyPendulum._my_turn():
+            raise RuntimeError(f"scheduled fault at step {self.lived}")
+        terminated = self.episodes % 2 == 0 and self.t == self.TERMINATE_AFTER
+        return self._obs(), reward, terminated, False, {}
+
+
+gym.register("Counter-v0", entry_point=Counter, max_episode_steps=Counter.TIME_LIMIT)
