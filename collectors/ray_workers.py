@@ -139,12 +139,20 @@ class RayWorkers:
 
     def _seed(self, seed: int) -> None:
         """``RayCollector.set_seed``, each actor seeded after the previous one, as TorchRL does,
-        with a bounded wait: an actor Ray cannot place would otherwise block here forever."""
+        with a bounded wait: an actor Ray cannot place would otherwise block here forever.
+
+        Each actor's collector is reset after its seed: seeding resets the gymnasium envs, and
+        TorchRL's collector would start from the observation of its earlier reset, so that its
+        first transition joined two episodes (seen with n-step windows, tests/test_ray.py)."""
         for worker, actor in enumerate(self.actors):
             ref = actor.set_seed.remote(seed)
             if not ray.wait([ref], timeout=self.batch_timeout)[0]:
                 raise WorkerFailure(worker, f"did not start within {self.batch_timeout:g} s", startup=True)
             seed = self._fetch(worker, ref)
+            ref = actor.reset.remote()
+            if not ray.wait([ref], timeout=self.batch_timeout)[0]:
+                raise WorkerFailure(worker, f"did not reset within {self.batch_timeout:g} s", startup=True)
+            self._fetch(worker, ref)
 
     def batches(self):
         while True:

@@ -15,6 +15,7 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
 from losses import BatchError, DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor
+from losses.networks import make_value
 from tests.test_losses import ACT, GAMMA, OBS, WIDTH, box, make_batch, perturb
 
 OURS = {"sac": SACLoss, "td3": TD3Loss, "ddpg": DDPGLoss}
@@ -115,9 +116,10 @@ def test_td3_returns_the_actor_term_at_every_call_unless_delayed():
     assert all("loss_actor" in loss(make_batch(8)).keys() for _ in range(3))
 
 
-@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
+@pytest.mark.parametrize("kind", ["sac", "sac_v1", "td3", "ddpg"])
 def test_prioritized_replay_gets_td_errors_and_its_weights_count(kind):
-    loss = _build(kind, loss_function="l2")
+    v1 = {"paper_v1": True, "value_network": make_value(OBS, WIDTH)} if kind == "sac_v1" else {}
+    loss = _build("sac" if v1 else kind, loss_function="l2", **v1)
     SoftUpdate(loss, tau=0.01)
     rb = TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=LazyTensorStorage(64), batch_size=32)
     rb.extend(make_batch(64))

@@ -52,6 +52,11 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("device=cuda:x", "device"),
         ("device=cuda:99", "device"),  # with CUDA or without
         ("collector.workers=100", "collector.workers"),  # more than can start within batch_timeout_s
+        ("replay.n_step=0", "replay.n_step"),
+        ("replay.alpha=-0.5", "replay.alpha"),
+        ("replay.beta=1.5", "replay.beta"),
+        ("replay.eps=0", "replay.eps"),
+        ("algo=td3 loss=plugin_losses:SilentTD3 replay.prioritized=true", "replay.prioritized"),  # no td_error
     ],
 )
 def test_bad_input_is_one_line_naming_the_field(override, field, capsys, tmp_path, monkeypatch):

@@ -170,3 +170,26 @@ def test_more_actors_than_the_cluster_has_cpus_is_one_line(tmp_path):
     assert proc.wait(120) == 2
     last = [line for line in stderr_of(proc).splitlines() if line.strip()][-1]
     assert last.startswith("offpolicy: error: ray.cpus_per_worker: 2 actors × 1 CPUs need 2, the Ray cluster has 1"), last
+
+
+def test_ray_actors_batches_become_n_step_transitions_in_a_prioritized_buffer(tmp_path):
+    """The learner makes each actor's n-step windows (one stream per actor and env, across its
+    batches) and owns the priorities."""
+    from test_nstep import ENV, GAMMA, check_targets, stored_rows
+
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, *RAY, f"env={ENV}", "replay.n_step=3", f"algo.gamma={GAMMA}", "replay.prioritized=true",
+                  "collector.envs_per_worker=2", "collector.frames_per_batch=4", "algo.batch_size=32",
+                  "init_random_frames=100", "total_frames=600")
+    try:
+        finish(proc, 240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["exit_code"] == 0 and summary["frames"] >= 600 and summary["updates"] > 0, summary
+    rows = stored_rows(run_dir, tmp_path)
+    check_targets(rows, 3)
+    assert summary["frames"] - len(rows) == 2 * 2 * 3, "each actor's 2 envs hold back 3 frames"
+    priorities = (Path(summary["checkpoint"]) / "buffer/priorities.bin").read_bytes()
+    assert len(set(torch.frombuffer(bytearray(priorities), dtype=torch.float64).tolist())) > len(rows) // 2
