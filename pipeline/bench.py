@@ -131,6 +131,50 @@ def bench_learners(
     ]
 
 
+def bench_replay(algo: str, batch_size: int, frames: int = 100_000, rounds: int = 5, updates_per_round: int = 100) -> dict:
+    """Learner updates/s drawing its batches from the shared buffer, uniform and prioritized side
+    by side (interleaved rounds, one learner): what prioritized replay costs an update.
+
+    Each update samples (a gather of ``replay.sample_ahead`` batches every 8th, from the
+    sum-tree when prioritized), trains, and for prioritized replay writes the batch's td errors
+    back into the tree; one new frame an update arrives, as at UTD 1, and is marked at the next
+    sample.
+    """
+    from pipeline.buffer import BatchesAhead, make_replay_buffer
+
+    cpu = torch.device("cpu")
+    learner = make_bench_learner(algo, "ours", False, cpu)
+    rows = synthetic_batch(frames, cpu)
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind, priorities in (("uniform", None), ("prioritized", {"alpha": 0.6, "beta": 0.4, "eps": 1e-6})):
+            replay_buffer = make_replay_buffer(frames + rounds * updates_per_round * 2, batch_size * 8,
+                                               Path(tmp) / kind, priorities=priorities)
+            replay_buffer.extend(rows)
+            runs[kind] = (replay_buffer, BatchesAhead(replay_buffer, batch_size), [])
+
+        def update(replay_buffer, sample) -> None:
+            replay_buffer.extend(rows[:1])
+            batch = sample()
+            learner.update(batch)
+            if replay_buffer is runs["prioritized"][0]:
+                replay_buffer.update_tensordict_priority(batch)
+
+        for replay_buffer, sample, _ in runs.values():  # warm-up
+            for _ in range(20):
+                update(replay_buffer, sample)
+        for _ in range(rounds):
+            for replay_buffer, sample, times in runs.values():
+                start = time.perf_counter()
+                for _ in range(updates_per_round):
+                    update(replay_buffer, sample)
+                times.append(updates_per_round / (time.perf_counter() - start))
+    uniform, prioritized = (statistics.median(runs[k][2]) for k in ("uniform", "prioritized"))
+    return {"algo": algo, "batch_size": batch_size, "buffer_frames": frames, "uniform_updates_per_s": uniform,
+            "prioritized_updates_per_s": prioritized, "cost": 1 - prioritized / uniform,
+            "rounds": {k: v[2] for k, v in runs.items()}}
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -564,7 +608,7 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 
 
 #: What ``--parts`` takes.
-PARTS = {"simulator", "collection", "learner", "end_to_end", "ray", "startup", "checkpoint", "under-load"}
+PARTS = {"simulator", "collection", "learner", "replay", "end_to_end", "ray", "startup", "checkpoint", "under-load"}
 
 
 def _e2e_frames(text: str) -> int:
@@ -588,7 +632,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
-                        help="comma-separated; also ray (the Ray backend, needs .[ray]), startup (workers' "
+                        help="comma-separated; also replay (updates/s with uniform and prioritized replay), "
+                             "ray (the Ray backend, needs .[ray]), startup (workers' "
                              "start-up time), checkpoint (a checkpoint's write, verify and restore time)")
     parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
                         help="frames in the checkpoint part's buffer")
@@ -612,7 +657,7 @@ def main(argv: list[str]) -> int:
     unknown = [a for a in algos if a not in BENCHMARKED]
     if unknown:
         parser.error(f"--algos: unknown algo {unknown[0]!r}; accepted: {', '.join(BENCHMARKED)}")
-    if parts - {"learner"}:  # every other part steps the env
+    if parts - {"learner", "replay"}:  # every other part steps the env
         try:
             inspect_env(args.env)
         except EnvError as err:
@@ -649,6 +694,13 @@ def main(argv: list[str]) -> int:
             results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
         report["learner"] = [asdict(r) for r in results]
         sections.append(markdown(results))
+    if "replay" in parts:
+        settle()
+        report["replay"] = replay = [bench_replay(a, b) for a in algos for b in (args.batch_sizes or [256])]
+        sections.append("Replay (updates/s from the shared buffer, 100k frames, interleaved rounds):\n\n"
+                        "| algo | batch | uniform | prioritized | cost |\n|---|---|---|---|---|\n" + "\n".join(
+                            f"| {r['algo']} | {r['batch_size']} | {r['uniform_updates_per_s']:.1f} | "
+                            f"{r['prioritized_updates_per_s']:.1f} | {r['cost']:.1%} |" for r in replay))
     if "end_to_end" in parts:
         def rate(compiled: bool) -> float:
             key = ("sac", "ours", compiled, 256, str(_learner_device()))
