@@ -140,7 +140,7 @@ def bench_replay(algo: str, batch_size: int, frames: int = 100_000, rounds: int 
     back into the tree; one new frame an update arrives, as at UTD 1, and is marked at the next
     sample.
     """
-    from pipeline.buffer import BatchesAhead, make_replay_buffer
+    from collectors.replay import BatchesAhead, make_replay_buffer
 
     cpu = torch.device("cpu")
     learner = make_bench_learner(algo, "ours", False, cpu)
@@ -244,10 +244,10 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     """
     from collectors.envs import CollectionShape
     from collectors.factory import make_collector, shutdown_collector
-    from pipeline.buffer import make_replay_buffer
+    from collectors.replay import make_replay_buffer
     from pipeline.builder import make_learner, make_loss, make_worker_policy
     from pipeline.config import compose
-    from pipeline.rate_limiter import InsertGate
+    from collectors.rate_limiter import InsertGate
 
     cfg = compose([f"env={env_id}", "device=cpu"])
     info = inspect_env(env_id)
@@ -320,7 +320,7 @@ def bench_startup(env_id: str, workers: int) -> dict:
     from collectors.envs import CollectionShape
     from collectors.factory import make_collector, shutdown_collector
     from collectors.supervisor import started
-    from pipeline.buffer import make_replay_buffer
+    from collectors.replay import make_replay_buffer
     from pipeline.builder import make_learner, make_loss, make_worker_policy
     from pipeline.config import compose
 
@@ -344,7 +344,7 @@ def bench_checkpoint(env_id: str, frames: int) -> dict:
     """Seconds to write, verify and restore a checkpoint whose buffer holds ``frames`` frames of
     ``env_id`` (a random rollout's frames, repeated), and its size."""
     from collectors.envs import make_env
-    from pipeline.buffer import make_replay_buffer
+    from collectors.replay import make_replay_buffer
     from pipeline.checkpoint import Checkpointer, restore_buffer
 
     env = make_env(env_id)
@@ -509,7 +509,7 @@ def bench_ray_buffers(env_id: str, batches: int = 20, samples: int = 200) -> dic
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     from collectors.envs import env_factory
-    from pipeline.buffer import make_replay_buffer
+    from collectors.replay import make_replay_buffer
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:

@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict
 
-from pipeline.buffer import BatchesAhead, make_replay_buffer
+from collectors.replay import BatchesAhead, make_replay_buffer
 
 ENVS, STEPS = 4, 5
 

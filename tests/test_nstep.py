@@ -14,7 +14,7 @@ import fault_envs  # noqa: F401  (registers Counter-v0)
 from collectors.envs import make_env
 from collectors.nstep import NStepReturns, episode_ends
 from helpers import run
-from pipeline.buffer import episode_returns, make_replay_buffer
+from collectors.replay import episode_returns, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, restore_buffer
 
 GAMMA = 0.9

@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from helpers import run
-from pipeline.buffer import anneal_beta, make_replay_buffer
+from collectors.replay import anneal_beta, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, restore_buffer
 from pipeline.cli import main
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 
-from pipeline.rate_limiter import InsertGate, SamplesPerInsert
+from collectors.rate_limiter import InsertGate, SamplesPerInsert
 
 
 def test_updates_follow_the_ratio_after_min_frames():

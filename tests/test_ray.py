@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from helpers import command_line, finish, launch, stderr_of, wait_for_claims, workers_of
-from pipeline.buffer import make_replay_buffer
+from collectors.replay import make_replay_buffer
 from pipeline.checkpoint import restore_buffer, verified
 from pipeline.config import ConfigError, compose
 

@@ -25,7 +25,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
 from helpers import children, claimed_frames, command_line, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
-from pipeline.buffer import OwnedLock, WriteLockLost, make_replay_buffer
+from collectors.replay import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verified
 
 #: Faults, not learning, are under test: a quarter of the updates, weights pushed every 25.

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from helpers import children, finish, launch, run, stderr_of, wait_for_claims
-from pipeline.buffer import make_replay_buffer
+from collectors.replay import make_replay_buffer
 from pipeline.checkpoint import MANIFEST, Checkpointer, UnsafeCheckpoint, restore_buffer
 from pipeline.cli import main
 

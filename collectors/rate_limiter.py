@@ -119,3 +119,70 @@ class InsertGate:
     def read_claimed(path: Path) -> int:
         state = np.fromfile(path, dtype=np.int64)
         return int(state[1]) if state.size == 2 else 0
+
+
+class RateLimiter:
+    """Both sides of the rate limit over one shared buffer, and the run's frame count.
+
+    The learner asks how many updates are due and, after them, ``release``s the gate to what
+    they consumed plus ``tolerance`` (two batches per worker), never past ``total_frames``
+    rounded up to whole batches (workers claim whole batches: a cap between two would admit
+    none at the end). ``frames`` are those the workers collected in this run, read off the
+    buffer: those it holds, dropped or held back included.
+
+    Args:
+        replay_buffer: the shared buffer (``frames_seen``: every frame the workers handed over).
+        gate_path: the file of the workers' ``InsertGate``.
+        ratio: updates per collected frame (``utd_ratio``).
+        min_frames: frames before the first update.
+        total_frames: the run's end.
+        workers: how many workers claim from the gate.
+        frames_per_batch: one worker's batch, one claim.
+        frames: frames of the run before this session (a resumed run's).
+        updates: updates of the run before this session.
+    """
+
+    def __init__(self, replay_buffer, gate_path: Path, *, ratio: float, min_frames: int, total_frames: int,
+                 workers: int, frames_per_batch: int, frames: int = 0, updates: int = 0):
+        self.replay_buffer = replay_buffer
+        self.samples = SamplesPerInsert(ratio, min_frames)
+        self.total_frames, self.workers, self.frames_per_batch = total_frames, workers, frames_per_batch
+        self.tolerance = 2 * workers * frames_per_batch
+        self.frame_cap = math.ceil(total_frames / frames_per_batch) * frames_per_batch
+        self._before = replay_buffer.frames_seen - frames
+        limit = self.samples.insert_limit(updates, self.tolerance, self.frame_cap)
+        self.gate = InsertGate(gate_path, frames_per_batch, limit=limit, claimed=frames)
+
+    @property
+    def frames(self) -> int:
+        return self.replay_buffer.frames_seen - self._before
+
+    def all_in(self) -> bool:
+        """Every frame of the run is in the buffer, some perhaps not yet yielded by a collector."""
+        return self.frames >= self.total_frames
+
+    def updates_due(self, frames: int, updates: int) -> int:
+        return self.samples.updates_due(frames, updates)
+
+    def measured(self, frames: int, updates: int) -> float:
+        return self.samples.measured(frames, updates)
+
+    def release(self, updates: int) -> None:
+        """Raise the gate to what ``updates`` consumed plus the tolerance. A worker has at most
+        one batch claimed and not yet inserted; claims beyond that were dropped (TorchRL skips a
+        rollout when a message arrives mid-collection) and are handed back, so the gate never
+        deadlocks."""
+        lost = max(0, self.gate.claimed - self.frames - self.workers * self.frames_per_batch)
+        self.gate.set_limit(self.samples.insert_limit(updates, self.tolerance, self.frame_cap) + lost)
+
+    def restart(self) -> None:
+        """For fresh workers, once the old ones are gone: the gate forgets their claims. Frames a
+        dead worker inserted without telling the loop are counted only at the next batch, so the
+        gate lets one batch per worker through whatever the ratio: otherwise none could arrive."""
+        frames = self.frames
+        self.gate.rebase(frames)
+        self.gate.set_limit(min(frames + self.workers * self.frames_per_batch, self.frame_cap))
+
+    def close(self) -> None:
+        """Release every waiting worker, to stop."""
+        self.gate.close()
