@@ -623,6 +623,132 @@ def _sizes(text: str) -> list[int]:
     return [positive_int(size) for size in text.split(",")]
 
 
+def _simulator_and_collection(args, parts: set, report: dict, sections: list) -> list[CollectionResult]:
+    """The simulator's limit; with the collection part, frames/s of each collection shape against it."""
+    collection: list[CollectionResult] = []
+    report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
+    if "collection" in parts:
+        grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
+        if not args.quick:
+            grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
+                     (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
+        for workers, envs, sync in grid:
+            collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
+        report["collection"] = [asdict(r) for r in collection]
+    sections.append(collection_markdown(simulator, collection))
+    return collection
+
+
+def _learners(args, algos: list[str], report: dict, sections: list) -> list[LearnerResult]:
+    """Updates/s of our losses and TorchRL's, eager and compiled, on each device."""
+    results: list[LearnerResult] = []
+    settle()
+    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    compiled = [False] if args.quick else [False, True]
+    impls = ("ours", "torchrl", "torchrl-sota")
+    configs = [(a, impl, c) for a in algos for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
+    batch_sizes = [256] if args.quick else [256, 1024]
+    if args.batch_sizes:
+        batch_sizes = args.batch_sizes
+    graphs = [] if args.quick else [(a, "ours-cudagraphs", True) for a in algos]
+    for device in devices:
+        on_device = configs + (graphs if device.type == "cuda" else [])
+        results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
+    report["learner"] = [asdict(r) for r in results]
+    sections.append(markdown(results))
+    return results
+
+
+def _replay_part(args, algos: list[str], report: dict, sections: list) -> None:
+    """Updates/s with uniform and prioritized replay, side by side."""
+    settle()
+    report["replay"] = replay = [bench_replay(a, b) for a in algos for b in (args.batch_sizes or [256])]
+    sections.append("Replay (updates/s from the shared buffer, 100k frames, interleaved rounds):\n\n"
+                    "| algo | batch | uniform | prioritized | cost |\n|---|---|---|---|---|\n" + "\n".join(
+                        f"| {r['algo']} | {r['batch_size']} | {r['uniform_updates_per_s']:.1f} | "
+                        f"{r['prioritized_updates_per_s']:.1f} | {r['cost']:.1%} |" for r in replay))
+
+
+def _end_to_end_part(args, results: list[LearnerResult], e2e_frames: int, report: dict, sections: list) -> None:
+    """Whole runs at UTD 1, in each set-up, beside Stable-Baselines3 (full runs)."""
+    def rate(compiled: bool) -> float:
+        key = ("sac", "ours", compiled, 256, str(_learner_device()))
+        ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
+        return ours[0].updates_per_s if ours else float("nan")
+
+    setups = {"end_to_end": {}}
+    if not args.quick:
+        workers, envs = BATCHED_SHAPE
+        setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs}
+        setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
+    # Stable-Baselines3 right before the runs and after each round of them (full runs only,
+    # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
+    sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
+    rounds: dict[str, list[dict]] = {name: [] for name in setups}
+    for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
+        for name, kwargs in setups.items():
+            rounds[name].append(bench_end_to_end(args.env, e2e_frames, rate(kwargs.get("compile", False)), **kwargs))
+        if sb3_runs and sb3_runs[0] is not None:
+            settle()
+            sb3_runs.append(bench_sb3(args.env, 2000))
+    if not sb3_runs or sb3_runs[0] is None:  # --quick, or Stable-Baselines3 not installed
+        sb3_runs = []
+    sb3 = statistics.mean(sb3_runs) if sb3_runs else None
+    for name, runs in rounds.items():
+        for e2e in runs:
+            e2e["sb3_sac_steps_per_s"] = sb3
+            e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs or None
+            e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
+            e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
+        report[name] = e2e = _median_run(runs)
+        sections.append(_end_to_end_line(e2e, sb3, args.quick))
+
+
+def _ray_part(args, e2e_frames: int, report: dict, sections: list) -> None:
+    """The Ray backend's run beside the process backend's, and its buffer costs."""
+    rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
+    settle()
+    e2e = report.get("end_to_end") or bench_end_to_end(args.env, e2e_frames, rate)  # the process run
+    ray_e2e = bench_end_to_end(args.env, e2e_frames, rate, backend="ray")
+    report["ray"] = ray = {"process": e2e, "ray": ray_e2e, "buffers": bench_ray_buffers(args.env)}
+    b = ray["buffers"]
+    sections.append(
+        f"Ray backend (SAC, {args.env}, UTD 1, {e2e_frames} frames, local Ray with 2 CPUs): "
+        f"{ray_e2e['env_frames_per_s']:.1f} frames/s against {e2e['env_frames_per_s']:.1f} with processes "
+        f"({ray_e2e['env_frames_per_s'] / e2e['env_frames_per_s']:.2f}×); policy lag {ray_e2e['policy_lag_mean']:.2f} "
+        f"versions. Learner's data cost per update: local buffer {b['local_ms_per_update']:.2f} ms "
+        f"(fetch + extend {b['local_fetch_extend_ms_per_batch']:.1f} ms per batch, sample {b['local_sample_ms']:.2f} ms), "
+        f"Ray-hosted buffer {b['hosted_ms_per_update']:.2f} ms"
+    )
+
+
+def _under_load_part(args, report: dict, sections: list) -> None:
+    """The default job alone and beside busy processes."""
+    alone = bench_under_load(0, args.under_load_frames)
+    loaded = [bench_under_load(n, args.under_load_frames) for n in args.busy]
+    report["under_load"] = [alone, *loaded]
+    sections.append(f"Under load (the default job, {args.under_load_frames} frames; steady updates/s): alone "
+                    f"{alone['updates_per_s_steady']:.1f}; " + "; ".join(
+                        f"beside {r['busy']} busy {'process' if r['busy'] == 1 else 'processes'} "
+                        f"{r['updates_per_s_steady']:.1f} ({r['updates_per_s_steady'] / alone['updates_per_s_steady']:.0%})"
+                        for r in loaded))
+
+
+def _startup_part(args, report: dict, sections: list) -> None:
+    """Seconds until every worker reports ready, for 1 to 8 workers."""
+    report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
+    sections.append(f"Worker start-up ({args.env}, {os.cpu_count()} cores), seconds until every worker reports ready: "
+                    + ", ".join(f"{r['workers']} workers {r['startup_s']:.1f} s" for r in runs))
+
+
+def _checkpoint_part(args, report: dict, sections: list) -> None:
+    """A checkpoint's write, verification and restore times."""
+    report["checkpoint"] = c = bench_checkpoint(args.env, args.checkpoint_frames)
+    sections.append(f"Checkpoint of {c['frames']:,} {args.env} frames ({c['bytes'] / 2**20:.0f} MiB): written and "
+                    f"hashed in {c['write_s']:.2f} s, verified (sha256 of every file) in {c['verify_s']:.2f} s, "
+                    f"buffer restored in {c['restore_s']:.2f} s")
+
+
 def main(argv: list[str]) -> int:
     parser = Parser(prog="offpolicy bench", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="eager only, batch 256, fewer rounds")
@@ -666,106 +792,20 @@ def main(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     report: dict = {"machine": platform.platform(), "cpu_threads": torch.get_num_threads(), "torch": torch.__version__}
     sections = [f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"]
-    collection: list[CollectionResult] = []
-    if parts & {"simulator", "collection"}:
-        report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
-        if "collection" in parts:
-            grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
-            if not args.quick:
-                grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
-                         (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
-            for workers, envs, sync in grid:
-                collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
-            report["collection"] = [asdict(r) for r in collection]
-        sections.append(collection_markdown(simulator, collection))
-    results: list[LearnerResult] = []
-    if parts & {"learner", "end_to_end"}:
-        settle()
-        devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
-        compiled = [False] if args.quick else [False, True]
-        impls = ("ours", "torchrl", "torchrl-sota")
-        configs = [(a, impl, c) for a in algos for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
-        batch_sizes = [256] if args.quick else [256, 1024]
-        if args.batch_sizes:
-            batch_sizes = args.batch_sizes
-        graphs = [] if args.quick else [(a, "ours-cudagraphs", True) for a in algos]
-        for device in devices:
-            on_device = configs + (graphs if device.type == "cuda" else [])
-            results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
-        report["learner"] = [asdict(r) for r in results]
-        sections.append(markdown(results))
+    collection = _simulator_and_collection(args, parts, report, sections) if parts & {"simulator", "collection"} else []
+    results = _learners(args, algos, report, sections) if parts & {"learner", "end_to_end"} else []
     if "replay" in parts:
-        settle()
-        report["replay"] = replay = [bench_replay(a, b) for a in algos for b in (args.batch_sizes or [256])]
-        sections.append("Replay (updates/s from the shared buffer, 100k frames, interleaved rounds):\n\n"
-                        "| algo | batch | uniform | prioritized | cost |\n|---|---|---|---|---|\n" + "\n".join(
-                            f"| {r['algo']} | {r['batch_size']} | {r['uniform_updates_per_s']:.1f} | "
-                            f"{r['prioritized_updates_per_s']:.1f} | {r['cost']:.1%} |" for r in replay))
+        _replay_part(args, algos, report, sections)
     if "end_to_end" in parts:
-        def rate(compiled: bool) -> float:
-            key = ("sac", "ours", compiled, 256, str(_learner_device()))
-            ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
-            return ours[0].updates_per_s if ours else float("nan")
-
-        setups = {"end_to_end": {}}
-        if not args.quick:
-            workers, envs = BATCHED_SHAPE
-            setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs}
-            setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
-        # Stable-Baselines3 right before the runs and after each round of them (full runs only,
-        # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
-        sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
-        rounds: dict[str, list[dict]] = {name: [] for name in setups}
-        for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
-            for name, kwargs in setups.items():
-                rounds[name].append(bench_end_to_end(args.env, e2e_frames, rate(kwargs.get("compile", False)), **kwargs))
-            if sb3_runs and sb3_runs[0] is not None:
-                settle()
-                sb3_runs.append(bench_sb3(args.env, 2000))
-        if not sb3_runs or sb3_runs[0] is None:  # --quick, or Stable-Baselines3 not installed
-            sb3_runs = []
-        sb3 = statistics.mean(sb3_runs) if sb3_runs else None
-        for name, runs in rounds.items():
-            for e2e in runs:
-                e2e["sb3_sac_steps_per_s"] = sb3
-                e2e["sb3_sac_steps_per_s_before_after"] = sb3_runs or None
-                e2e["vs_sb3"] = e2e["env_frames_per_s"] / sb3 if sb3 else None
-                e2e["vs_sb3_steady"] = e2e["env_frames_per_s_steady"] / sb3 if sb3 else None
-            report[name] = e2e = _median_run(runs)
-            sections.append(_end_to_end_line(e2e, sb3, args.quick))
+        _end_to_end_part(args, results, e2e_frames, report, sections)
     if "ray" in parts:
-        rate = report.get("end_to_end", {}).get("learner_only_updates_per_s", float("nan"))
-        settle()
-        e2e = report.get("end_to_end") or bench_end_to_end(args.env, e2e_frames, rate)  # the process run
-        ray_e2e = bench_end_to_end(args.env, e2e_frames, rate, backend="ray")
-        report["ray"] = ray = {"process": e2e, "ray": ray_e2e, "buffers": bench_ray_buffers(args.env)}
-        b = ray["buffers"]
-        sections.append(
-            f"Ray backend (SAC, {args.env}, UTD 1, {e2e_frames} frames, local Ray with 2 CPUs): "
-            f"{ray_e2e['env_frames_per_s']:.1f} frames/s against {e2e['env_frames_per_s']:.1f} with processes "
-            f"({ray_e2e['env_frames_per_s'] / e2e['env_frames_per_s']:.2f}×); policy lag {ray_e2e['policy_lag_mean']:.2f} "
-            f"versions. Learner's data cost per update: local buffer {b['local_ms_per_update']:.2f} ms "
-            f"(fetch + extend {b['local_fetch_extend_ms_per_batch']:.1f} ms per batch, sample {b['local_sample_ms']:.2f} ms), "
-            f"Ray-hosted buffer {b['hosted_ms_per_update']:.2f} ms"
-        )
+        _ray_part(args, e2e_frames, report, sections)
     if "under-load" in parts:
-        alone = bench_under_load(0, args.under_load_frames)
-        loaded = [bench_under_load(n, args.under_load_frames) for n in args.busy]
-        report["under_load"] = [alone, *loaded]
-        sections.append(f"Under load (the default job, {args.under_load_frames} frames; steady updates/s): alone "
-                        f"{alone['updates_per_s_steady']:.1f}; " + "; ".join(
-                            f"beside {r['busy']} busy {'process' if r['busy'] == 1 else 'processes'} "
-                            f"{r['updates_per_s_steady']:.1f} ({r['updates_per_s_steady'] / alone['updates_per_s_steady']:.0%})"
-                            for r in loaded))
+        _under_load_part(args, report, sections)
     if "startup" in parts:
-        report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
-        sections.append(f"Worker start-up ({args.env}, {os.cpu_count()} cores), seconds until every worker reports ready: "
-                        + ", ".join(f"{r['workers']} workers {r['startup_s']:.1f} s" for r in runs))
+        _startup_part(args, report, sections)
     if "checkpoint" in parts:
-        report["checkpoint"] = c = bench_checkpoint(args.env, args.checkpoint_frames)
-        sections.append(f"Checkpoint of {c['frames']:,} {args.env} frames ({c['bytes'] / 2**20:.0f} MiB): written and "
-                        f"hashed in {c['write_s']:.2f} s, verified (sha256 of every file) in {c['verify_s']:.2f} s, "
-                        f"buffer restored in {c['restore_s']:.2f} s")
+        _checkpoint_part(args, report, sections)
     text = "\n\n".join(sections)
     print(text)
     if args.md:

@@ -216,6 +216,14 @@ def _hydra_message(err: Exception) -> str:
 
 def validate(c: TrainConfig) -> None:
     """Checks no type system does: ranges, choices, consistency. Raises ConfigError."""
+    _check_sizes(c)
+    _check_learner(c)
+    _check_collection(c)
+    _check_device_and_loss(c)
+
+
+def _check_sizes(c: TrainConfig) -> None:
+    """The algo is known; sizes, rates and periods are positive; some update runs."""
     a = c.algo
     if a.name not in ALGOS:
         raise ConfigError(f"algo.name: {a.name!r} is not one of {', '.join(ALGOS)}")
@@ -254,6 +262,11 @@ def validate(c: TrainConfig) -> None:
             f"total_frames: {c.total_frames} is not past learning's start at {learning_starts} frames "
             f"(init_random_frames={c.init_random_frames}, algo.batch_size={a.batch_size}): no update would run"
         )
+
+
+def _check_learner(c: TrainConfig) -> None:
+    """The learner's settings: loss arguments, compilation, threads, the algo's coefficients."""
+    a = c.algo
     if c.loss_kwargs and not c.loss:
         raise ConfigError("loss_kwargs: set without loss=, whose constructor they are for")
     if c.cuda_graphs and not c.compile:
@@ -268,6 +281,11 @@ def validate(c: TrainConfig) -> None:
         raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
     if not 0 < a.tau <= 1:
         raise ConfigError(f"algo.tau: must be in (0, 1], got {a.tau}")
+
+
+def _check_collection(c: TrainConfig) -> None:
+    """The workers, the replay buffer and the backend."""
+    a = c.algo
     if c.collector.non_finite not in NON_FINITE_MODES:
         raise ConfigError(
             f"collector.non_finite: {c.collector.non_finite!r}; accepted: {', '.join(NON_FINITE_MODES)}"
@@ -303,6 +321,11 @@ def validate(c: TrainConfig) -> None:
             f"collector.frames_per_batch: {c.collector.frames_per_batch} is not a multiple of "
             f"collector.envs_per_worker={c.collector.envs_per_worker}"
         )
+
+
+def _check_device_and_loss(c: TrainConfig) -> None:
+    """The device exists; a custom loss imports and fits the algo's policy."""
+    a = c.algo
     if c.device not in ("auto", "cpu", "cuda") and not c.device.startswith("cuda:"):
         raise ConfigError(f"device: {c.device!r}; accepted: auto, cpu, cuda, cuda:N")
     if c.device.startswith("cuda"):

@@ -35,6 +35,17 @@ def actors_of(proc) -> list[psutil.Process]:
     return [p for p in ray_processes(proc) if command_line(p).startswith("ray::FaultReportingCollector")]
 
 
+def run_to_end(run_dir: Path, *overrides: str, timeout: float = 240) -> dict:
+    """A Ray run in a subprocess, to its end; its summary."""
+    proc = launch(run_dir, *RAY, *overrides)
+    try:
+        finish(proc, timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    return json.loads((run_dir / "summary.json").read_text())
+
+
 def assert_all_gone(processes: list[psutil.Process], timeout: float) -> None:
     gone, alive = psutil.wait_procs(processes, timeout=timeout)
     assert not alive, [command_line(p)[:80] for p in alive]
@@ -88,14 +99,7 @@ def test_sigkill_of_the_learner_leaves_no_ray_process_within_90s(tmp_path):
 
 @pytest.mark.slow
 def test_sync_ray_workers_with_batched_envs_train(tmp_path):
-    run_dir = tmp_path / "run"
-    proc = launch(run_dir, *RAY, "total_frames=1600", "collector.sync=true", "collector.envs_per_worker=2")
-    try:
-        finish(proc, 240)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = run_to_end(tmp_path / "run", "total_frames=1600", "collector.sync=true", "collector.envs_per_worker=2")
     assert summary["frames"] == 1600 == summary["buffer_size"] and summary["updates"] >= 1600 - 400 - 2 * 2 * 200, summary
 
 
@@ -178,15 +182,9 @@ def test_ray_actors_batches_become_n_step_transitions_in_a_prioritized_buffer(tm
     from test_nstep import ENV, GAMMA, check_targets, stored_rows
 
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, *RAY, f"env={ENV}", "replay.n_step=3", f"algo.gamma={GAMMA}", "replay.prioritized=true",
-                  "collector.envs_per_worker=2", "collector.frames_per_batch=4", "algo.batch_size=32",
-                  "init_random_frames=100", "total_frames=600")
-    try:
-        finish(proc, 240)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = run_to_end(run_dir, f"env={ENV}", "replay.n_step=3", f"algo.gamma={GAMMA}", "replay.prioritized=true",
+                         "collector.envs_per_worker=2", "collector.frames_per_batch=4", "algo.batch_size=32",
+                         "init_random_frames=100", "total_frames=600")
     assert summary["exit_code"] == 0 and summary["frames"] >= 600 and summary["updates"] > 0, summary
     rows = stored_rows(run_dir, tmp_path)
     check_targets(rows, 3)
