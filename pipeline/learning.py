@@ -29,6 +29,10 @@ log = logging.getLogger("offpolicy")
 INTERRUPTED = (130, 143)  # Ctrl-C, SIGTERM
 
 
+#: Where a learning run keeps its evaluation curve, beside its tensorboard files.
+EVAL_CURVE = "eval_curve.json"
+
+
 def main(argv: list[str]) -> int:
     parser = Parser(prog="offpolicy learning", description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="", help="comma-separated; default: every env of configs/learning.yaml")
@@ -166,13 +170,32 @@ def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
 
 def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:
     summary = json.loads((run_dir / "summary.json").read_text())
-    acc = EventAccumulator(str(run_dir / "tb")).Reload()
-    curve = [(e.step, e.value) for e in acc.Scalars("eval/return_mean")]
+    curve = eval_curve(run_dir)
     return {
         "env": env, "algo": algo, "seed": seed, "frames": summary["frames"], "target": target,
         "final_return": summary["eval_return_mean"], "wall_time_s": summary["wall_time_s"],
         "env_frames_per_s": summary["env_frames_per_s"], "curve": curve,
     }
+
+
+def eval_curve(run_dir: Path) -> list[tuple[int, float]]:
+    """The run's deterministic evaluations as (frames, mean return), read from its tensorboard
+    file once and kept beside it in ``eval_curve.json``: a run folder without its tensorboard
+    files (the documented runs) still reports. A file that is not such a list is not trusted:
+    the tensorboard file is read again."""
+    saved = run_dir / EVAL_CURVE
+    try:
+        curve = json.loads(saved.read_text())
+        if isinstance(curve, list) and all(
+            isinstance(p, list) and len(p) == 2 and isinstance(p[0], int) and isinstance(p[1], (int, float)) for p in curve
+        ):
+            return [(step, float(value)) for step, value in curve]
+    except (OSError, ValueError):
+        pass
+    acc = EventAccumulator(str(run_dir / "tb")).Reload()
+    curve = [(e.step, e.value) for e in acc.Scalars("eval/return_mean")]
+    saved.write_text(json.dumps(curve))
+    return curve
 
 
 def markdown_table(results: list[dict], grid: dict) -> str:

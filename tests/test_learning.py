@@ -112,3 +112,23 @@ def test_sac_reaches_the_pendulum_target_with_two_workers(tmp_path):
     summary = run(tmp_path, "algo.width=256", "init_random_frames=1000", "total_frames=20000",
                   "eval_every=5000", "eval_episodes=10", "collector.workers=2")
     assert summary["eval_return_mean"] > -200, summary
+
+
+def test_a_run_without_its_tensorboard_files_reports_from_its_eval_curve(tmp_path):
+    """The documented runs keep eval_curve.json, not tensorboard binaries; a damaged curve file
+    is read again from the tensorboard file, never trusted."""
+    import json
+
+    from pipeline.learning import EVAL_CURVE, eval_curve
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / EVAL_CURVE).write_text(json.dumps([[1000, -900.5], [2000, -300]]))
+    assert eval_curve(run_dir) == [(1000, -900.5), (2000, -300.0)]
+    (run_dir / EVAL_CURVE).write_text(json.dumps({"not": "a curve"}))
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(run_dir / "tb")) as writer:
+        writer.add_scalar("eval/return_mean", -150.0, 3000)
+    assert eval_curve(run_dir) == [(3000, -150.0)]
+    assert json.loads((run_dir / EVAL_CURVE).read_text()) == [[3000, -150.0]]
