@@ -105,8 +105,8 @@ def share_mujoco_model(envs: list[gym.Env]) -> int:
     ``MjData``; returns how many now share it.
 
     One model, many data is how MuJoCo runs simulations side by side. ``gym.make`` loads a model
-    per env (HalfCheetah: 0.5 MB), and 256 of them stepped in turn missed the caches: 70 µs a
-    step against 52 with one model (40 for one env alone). Only a model equal byte for byte to
+    per env, and many of them stepped in turn miss the caches (``docs/design.md`` has the
+    figures). Only a model equal byte for byte to
     the first is replaced, so envs built differently keep theirs; an env that changes its model
     while it runs (domain randomization) needs ``collector.share_model=false``.
     """

@@ -65,7 +65,7 @@ def make_collector(
         init_random_frames=shape.init_random_frames,
         replay_buffer=replay_buffer,
         postproc=NStepReturns(shape.n_step, shape.gamma, held=replay_buffer.held) if shape.n_step > 1 else None,
-        device=None,  # everything is on CPU already; "cpu" casts every step's TensorDict (1 env: 18% of a worker)
+        device=None,  # everything is on CPU already; "cpu" casts every step's TensorDict
         pre_collect_hook=pre_collect_hook,
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
     )

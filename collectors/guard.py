@@ -65,7 +65,7 @@ class EnvGuard(gym.Wrapper):
     def step(self, action):
         """The env's step between checks. The checks cost one comparison per array when all is
         well (NaN fails a bound), and the info dict is dropped: TorchRL reads none of it, and
-        merging it cost a vector env of 32 about 6% of a worker's time."""
+        merging it costs a vector env a share of its worker's time."""
         if self.checks:
             action = np.asarray(action)
             if action.shape != self._shape or not _in_bounds(action, self.low, self.high, self._bounded):
@@ -126,8 +126,7 @@ def _in_bounds(action: np.ndarray, low: np.ndarray, high: np.ndarray, bounded: b
 
 class VectorEnvGuard(gym.vector.VectorWrapper):
     """``EnvGuard``'s checks over a sync vector env of guarded envs, on the whole batch at once:
-    one comparison per array a step instead of one per env (4 of a HalfCheetah env's 42 µs a
-    step here). A failing row is handed to its env's guard, which names it and acts as alone.
+    one comparison per array a step instead of one per env. A failing row is handed to its env's guard, which names it and acts as alone.
     The per-env guards still step (counting steps, dropping the info dict, reporting raises)."""
 
     def __init__(self, env: gym.vector.SyncVectorEnv):

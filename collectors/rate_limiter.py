@@ -3,8 +3,9 @@
 The learner keeps ``updates ≈ ratio × (frames − min_frames)``; the workers may insert at most
 ``tolerance`` frames beyond what that ratio has consumed. TorchRL's multiprocess collectors do
 not bound this themselves: with a replay buffer, a worker whose queue slot is taken collects and
-inserts again every queue timeout while the learner is busy (measured: 9.2k frames in the buffer
-after 3k were handed to the loop), so the workers' side is gated here, from a pre-collect hook.
+inserts again every queue timeout while the learner is busy (the buffer then holds several
+times the frames handed to the loop), so the workers' side is gated here, from a pre-collect
+hook.
 """
 
 from __future__ import annotations

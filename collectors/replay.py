@@ -81,7 +81,7 @@ class FrameReplayBuffer(ReplayBuffer):
 
     A single-process TorchRL ``Collector`` given this buffer hands its rollout over as a lazy
     stack of per-step TensorDicts, whose flattening unbinds it into one TensorDict per frame; it
-    is stacked densely first, one stack per key (64 HalfCheetah envs: 4.0k → 12.9k frames/s).
+    is stacked densely first, one stack per key (``docs/design.md`` has the figures).
     The multiprocess workers already stack densely.
 
     Transitions with a non-finite observation, action or reward never enter: they are dropped
@@ -152,11 +152,10 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
     """TorchRL's memory-mapped storage, read through plain-tensor views of the same memory.
 
     Indexing the memory-mapped TensorDict wraps each result in a ``MemoryMappedTensor``, which
-    parses its file path, for every key and twice a read (slice to the length, then index):
-    a sample of 256 took 0.29 ms here, 0.15 ms through the views. A sampler's index (one 1-D
-    tensor) is gathered key by key with ``index_select`` into a TensorDict built without
-    TensorDict's checks: 14 HalfCheetah keys from 100k frames, 197 → 82 µs a read against
-    TensorDict indexing of the views. The views are rebuilt when the storage is replaced (its
+    parses its file path, for every key and twice a read (slice to the length, then index);
+    the views skip it. A sampler's index (one 1-D tensor) is gathered key by key with
+    ``index_select`` into a TensorDict built without TensorDict's checks, faster than TensorDict
+    indexing of the views (``docs/design.md`` has the figures). The views are rebuilt when the storage is replaced (its
     first write) and never pickled to the workers.
     """
 
@@ -242,9 +241,8 @@ class BatchesAhead:
     Uniform sampling with replacement draws each batch independently of the others, so the
     batches of one sample differ from batches drawn in turn only in missing the frames written
     in the meantime: at UTD 1, as many frames as there are batches in the sample. The buffer's
-    own ``batch_size`` sets how many rows one sample gathers: 8 batches of 256 HalfCheetah
-    frames (14 keys, 8,000 frames in the buffer) cost 49 µs a batch here, against 205 µs for a
-    sample each. On a GPU ``device``, the sample moves there whole, one copy per key for all
+    own ``batch_size`` sets how many rows one sample gathers: one gather for several batches
+    costs a fraction of a gather each (``docs/design.md``). On a GPU ``device``, the sample moves there whole, one copy per key for all
     its batches rather than one per key and batch.
     """
 

@@ -66,7 +66,7 @@ class CollectorConfig:
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     nice: int = doc(
         "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads take "
-        "precedence when the machine is busy (no clear gain measured at UTD 1 on 2 cores)", 0
+        "precedence when the machine is busy", 0
     )
     share_model: bool = doc(
         "the MuJoCo envs of a worker share one MjModel, each with its own MjData (a fifth less CPU a frame "
@@ -82,7 +82,7 @@ class ReplayConfig:
     capacity: int = doc("replay buffer capacity |D| in transitions", 1_000_000)
     sample_ahead: int = doc(
         "batches the learner's one sample of the buffer gathers, handed out in turn (each still uniform "
-        "over the buffer; a gather per batch cost 4× the CPU here)", 8
+        "over the buffer; one gather for several batches costs less than a gather each)", 8
     )
     n_step: int = doc(
         "steps each stored transition spans: the discounted rewards of up to n steps, then the "

@@ -43,7 +43,7 @@ class ForeachSoftUpdate(SoftUpdate):
     """TorchRL's ``SoftUpdate``, θ⁻ ← (1 − τ) θ⁻ + τ θ, as one ``torch._foreach_lerp_``.
 
     The (target, source) tensors are gathered on the first step, not walked as TensorDicts at
-    every step (0.4 ms of a 8 ms update here). They are updated in place by the optimizer and by
+    every step. They are updated in place by the optimizer and by
     ``load_state_dict``; build the updater after the loss has been moved to its device.
     """
 
@@ -108,10 +108,9 @@ class Learner:
             # versions of a function: a process that compiled more losses (the bench, 12; a
             # learning grid) ran the rest eager, with only a warning.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
-            # Inductor's own CPU randn (counter-based, element by element) took 0.5 ms of a SAC
-            # update for 3k normals: the eager generator is called instead (on a GPU, Inductor's
-            # fuses into the kernels). On CPU the graph's wrapper is C++, not Python: SAC at
-            # B=256 on 2 threads, 180 → 190 updates/s.
+            # Inductor's own CPU randn (counter-based, element by element) is slow: the eager
+            # generator is called instead (on a GPU, Inductor's fuses into the kernels). On CPU
+            # the graph's wrapper is C++, not Python (docs/performance.md has both figures).
             cpu = device.type == "cpu"
             options = {"fallback_random": cpu, "cpp_wrapper": cpu}
             if cuda_graphs:  # the forward's and the backward's kernels replayed as CUDA graphs
