@@ -61,15 +61,16 @@ class TD3Loss(DeterministicPath, TorchRLTD3Loss):
     ``loss_qvalue``: Σ_i (Q_i(s,a) − y)², y = r + γ(1−d) min_i Q⁻_i(s', ã'),
     ã' = clip(μ⁻(s') + clip(ε, −c, c), low, high), ε ~ N(0, σ²); ``loss_actor`` = −Q_1(s, μ(s)).
 
-    Beyond TorchRL's arguments:
-
-    - ``gamma``: the discount of the TD0 target, as ``make_value_estimator(TD0, gamma=...)``.
-    - ``policy_delay``: ``loss_actor`` only on every ``policy_delay``-th call (Fujimoto et al.
-      2018's delayed policy updates, d = 2), so that a learner stepping the actor and the
-      targets when ``loss_actor`` is present delays them. TorchRL's TD3Loss returns it at every
-      call (``policy_delay=1``) and leaves the delay to the training loop.
-    - ``relative_noise``: ``policy_noise`` and ``noise_clip`` are fractions of the action
-      half-range, as in the paper's code (σ = 0.2 · max_action); TorchRL's are absolute.
+    Args:
+        actor_network, qvalue_network: and TorchRL's keywords: ``torchrl.objectives.TD3Loss``'s,
+            with its defaults.
+        gamma: the discount of the TD0 target, as ``make_value_estimator(TD0, gamma=...)``.
+        policy_delay: ``loss_actor`` only on every ``policy_delay``-th call (Fujimoto et al.
+            2018's delayed policy updates, d = 2), so that a learner stepping the actor and the
+            targets when ``loss_actor`` is present delays them. TorchRL's TD3Loss returns it at
+            every call (``policy_delay=1``) and leaves the delay to the training loop.
+        relative_noise: ``policy_noise`` and ``noise_clip`` are fractions of the action
+            half-range, as in the paper's code (σ = 0.2 · max_action); TorchRL's are absolute.
     """
 
     out_keys = torchrl_out_keys(TorchRLTD3Loss)
@@ -176,8 +177,10 @@ class DDPGLoss(DeterministicPath, TorchRLDDPGLoss):
     ``loss_actor`` = −Q(s, μ(s)) at every call. μ' is the target actor with
     ``delay_actor=True`` (Lillicrap et al. 2015), the online actor otherwise (TorchRL's default).
 
-    Beyond TorchRL's arguments: ``gamma``, the discount of the TD0 target, as
-    ``make_value_estimator(TD0, gamma=...)``.
+    Args:
+        actor_network, value_network: and TorchRL's keywords: ``torchrl.objectives.DDPGLoss``'s,
+            with its defaults.
+        gamma: the discount of the TD0 target, as ``make_value_estimator(TD0, gamma=...)``.
     """
 
     out_keys = torchrl_out_keys(TorchRLDDPGLoss)

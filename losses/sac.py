@@ -63,13 +63,14 @@ class SACLoss(FastPath, TorchRLSACLoss):
     −log α (log π + H₀). v1 (a ``value_network``): y = r + γ(1−d) V⁻(s'), and V_ψ(s) regresses
     onto min_i Q_i(s, a) − α log π(a|s). Each term's gradient reaches only its own parameters.
 
-    Beyond TorchRL's arguments:
-
-    - ``gamma``: the discount of the TD0 target, as ``make_value_estimator(TD0, gamma=...)``.
-    - ``paper_v1``: SAC v1 as Haarnoja et al. 2018 (eq. 5-7) train it: every critic regresses
-      onto the whole batch. TorchRL's v1 gives critic i the i-th chunk of the batch. With
-      ``delay_qvalue=False`` and ``delay_actor=False`` V's target uses the online critics and
-      actor, as in the paper.
+    Args:
+        actor_network, qvalue_network, value_network: and every keyword up to
+            ``scalar_output_mode``: ``torchrl.objectives.SACLoss``'s, with its defaults.
+        gamma: the discount of the TD0 target, as ``make_value_estimator(TD0, gamma=...)``.
+        paper_v1: SAC v1 as Haarnoja et al. 2018 (eq. 5-7) train it: every critic regresses
+            onto the whole batch. TorchRL's v1 gives critic i the i-th chunk of the batch. With
+            ``delay_qvalue=False`` and ``delay_actor=False`` V's target uses the online critics
+            and actor, as in the paper.
 
     The matmul path (MLP critic, v2, TD0 target, a flat batch, reduction "mean" or "sum") also
     returns ``q_value`` and ``q_target``, the batch means of Q and y.
