@@ -41,6 +41,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
     parser.add_argument("--out", default="runs/learning")
     parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
+    parser.add_argument("--compare", default="", help="comma-separated grid folders (the same envs and seeds, other "
+                        "settings): their results side by side in OUT/compare.md and OUT/compare-<env>.png")
     parser.add_argument("overrides", nargs="*", help="key=value passed to every run")
     args = parser.parse_args(argv)
     grid = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "learning.yaml"))
@@ -53,6 +55,8 @@ def main(argv: list[str]) -> int:
         parser.error(f"--algos: unknown algo {sorted(set(algos) - set(BENCHMARKED))[0]!r}; accepted: {', '.join(BENCHMARKED)}")
     seeds = args.seeds if args.seeds is not None else grid["seeds"]
     out = Path(args.out)
+    if args.compare:
+        return compare([Path(f) for f in args.compare.split(",")], envs, out)
     if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
         for env in envs:
             for algo in algos:
@@ -228,6 +232,68 @@ def markdown_table(results: list[dict], grid: dict) -> str:
     return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
+def compare(folders: list[Path], envs: list[str], out: Path) -> int:
+    """Grids of the same envs and seeds under other settings, side by side: one table row per
+    env, algo and grid, and per env one plot with a panel per algo and a line per grid."""
+    grids = {}
+    for folder in folders:
+        try:
+            grids[folder.name] = [r for r in json.loads((folder / "results.json").read_text()) if r["env"] in envs]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise SystemExit(f"offpolicy learning: error: --compare: {folder / 'results.json'} does not read ({err})") from None
+    rows = ["| env | algo | grid | seeds | final return, mean ± std | per seed |", "|---|---|---|---|---|---|"]
+    for env in envs:
+        for algo in BENCHMARKED:
+            for name, results in grids.items():
+                finals = [r["final_return"] for r in results if (r["env"], r["algo"]) == (env, algo)]
+                if finals:
+                    std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+                    rows.append(f"| {env} | {algo} | {name} | {len(finals)} | {statistics.fmean(finals):.0f} ± {std:.0f} | "
+                                f"{', '.join(f'{f:.0f}' for f in finals)} |")
+        _plot_grids(env, {name: [r for r in results if r["env"] == env] for name, results in grids.items()},
+                    out / f"compare-{env}.png")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.md").write_text("\n".join(rows) + "\n")
+    print("\n".join(rows))
+    return 0
+
+
+def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
+    plt = _pyplot()
+    algos = [a for a in BENCHMARKED if any(r["algo"] == a for results in grids.values() for r in results)]
+    if plt is None or not algos:
+        return
+    fig, axes = plt.subplots(1, len(algos), figsize=(4.5 * len(algos), 3.6), squeeze=False)
+    for ax, algo in zip(axes[0], algos):
+        for name, results in grids.items():
+            curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
+            if curves:
+                steps, per_seed = seed_curves(curves)
+                (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({len(curves)} seeds)")
+                ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.15)
+        ax.set_title(f"{env}, {algo}")
+        ax.set_xlabel("environment frames")
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("deterministic evaluation return")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend, or None (with one warning) when it is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("no plots: matplotlib is missing (pip install -e '.[bench]')")
+        return None
+    return plt
+
+
 def seed_curves(curves: list[dict[int, float]]) -> tuple[list[int], np.ndarray]:
     """Each seed's {frames: return} on common steps, as [seeds, steps]. Evaluations land at batch
     boundaries, so the seeds' steps differ: each is interpolated onto the union of their steps,
@@ -239,15 +305,8 @@ def seed_curves(curves: list[dict[int, float]]) -> tuple[list[int], np.ndarray]:
 
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
     """Mean evaluation return over frames per algo, the seeds' range shaded, targets dashed."""
-    if not results:
-        return
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log.warning("no plots: matplotlib is missing (pip install -e '.[bench]')")
+    plt = _pyplot() if results else None
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     for algo in BENCHMARKED:

@@ -132,3 +132,25 @@ def test_a_run_without_its_tensorboard_files_reports_from_its_eval_curve(tmp_pat
         writer.add_scalar("eval/return_mean", -150.0, 3000)
     assert eval_curve(run_dir) == [(3000, -150.0)]
     assert json.loads((run_dir / EVAL_CURVE).read_text()) == [[3000, -150.0]]
+
+
+def test_compare_puts_grids_side_by_side(tmp_path, capsys):
+    """``--compare``: a row per env, algo and grid, and a plot per env."""
+    import json
+
+    from pipeline.learning import main
+
+    for name, finals in (("uniform", [-150.0, -170.0]), ("n_step3", [-140.0, -160.0])):
+        folder = tmp_path / name
+        folder.mkdir()
+        results = [{"env": "Pendulum-v1", "algo": "sac", "seed": s, "final_return": f,
+                    "curve": [[1000, -1200.0], [2000, f]]} for s, f in enumerate(finals)]
+        folder.joinpath("results.json").write_text(json.dumps(results))
+    out = tmp_path / "out"
+    assert main(["--envs", "Pendulum-v1", "--out", str(out), "--compare",
+                 f"{tmp_path / 'uniform'},{tmp_path / 'n_step3'}"]) == 0
+    table = (out / "compare.md").read_text()
+    assert "| Pendulum-v1 | sac | uniform | 2 | -160 ± 10 | -150, -170 |" in table
+    assert "| Pendulum-v1 | sac | n_step3 | 2 | -150 ± 10 | -140, -160 |" in table
+    with pytest.raises(SystemExit, match="results.json"):
+        main(["--envs", "Pendulum-v1", "--out", str(out), "--compare", str(tmp_path / "missing")])
