@@ -127,13 +127,22 @@ def test_training_stores_exact_targets_across_workers_batch_edges_and_a_restart(
     assert len(rows) == summary["buffer_size"] and 4 * 3 <= summary["frames"] - len(rows) <= 2 * 4 * 3
 
 
-def test_a_resumed_run_keeps_its_n_step_and_says_so_when_changed(tmp_path, capsys):
+def test_a_resumed_run_keeps_its_n_step_and_priorities_and_says_so_when_changed(tmp_path, capsys):
+    """Both together: a resume goes on with the stored n-step transitions and the priorities;
+    another n_step or a uniform buffer would not fit them, and is refused in one line."""
+    import numpy as np
+
     from pipeline.cli import main
 
-    summary = run(tmp_path, f"env={ENV}", "replay.n_step=2", f"algo.gamma={GAMMA}", "algo.batch_size=32",
-                  "init_random_frames=100", "total_frames=300", "eval_every=100000")
-    run_dir = summary["run_dir"]
-    assert main(["train", f"resume={run_dir}", "replay.n_step=3", "total_frames=800"]) == 2
-    assert "replay.n_step" in capsys.readouterr().err
+    summary = run(tmp_path, f"env={ENV}", "replay.n_step=2", f"algo.gamma={GAMMA}", "replay.prioritized=true",
+                  "algo.batch_size=32", "init_random_frames=100", "total_frames=300", "eval_every=100000")
+    run_dir = Path(summary["run_dir"])
+    meta = Checkpointer(run_dir / "checkpoints").load_latest().buffer
+    assert meta["priorities"]["marked"] == meta["write_count"] == summary["buffer_size"]
+    for change, field in (("replay.n_step=3", "replay.n_step"), ("replay.prioritized=false", "replay.prioritized")):
+        assert main(["train", f"resume={run_dir}", change, "total_frames=800"]) == 2
+        assert field in capsys.readouterr().err
     assert main(["train", f"resume={run_dir}", "total_frames=800"]) == 0
-    check_targets(stored_rows(Path(run_dir), tmp_path), 2)
+    check_targets(stored_rows(run_dir, tmp_path), 2)
+    priorities = np.fromfile(Checkpointer(run_dir / "checkpoints").latest() / "buffer/priorities.bin")
+    assert len(np.unique(priorities)) > len(priorities) // 2, "the sampled slots took their td errors"

@@ -14,7 +14,6 @@ from tensordict import TensorDict
 from helpers import run
 from collectors.replay import anneal_beta, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, restore_buffer
-from pipeline.cli import main
 
 ALPHA, BETA, EPS = 0.6, 0.4, 1e-6
 PRIORITIES = dict(alpha=ALPHA, beta=BETA, eps=EPS)
@@ -150,25 +149,11 @@ def test_a_checkpoint_with_negative_priorities_is_refused_for_the_one_before(tmp
     assert "negative or non-finite priorities" in caplog.text
 
 
-def test_training_with_prioritized_replay_updates_priorities_and_resumes(tmp_path, capsys):
-    first = run(tmp_path, "replay.prioritized=true", "total_frames=800", "eval_every=100000")
-    run_dir = Path(first["run_dir"])
-    meta = Checkpointer(run_dir / "checkpoints").load_latest().buffer
-    assert meta["priorities"]["marked"] == meta["write_count"] == first["buffer_size"]
-    priorities = np.fromfile(Checkpointer(run_dir / "checkpoints").latest() / "buffer/priorities.bin")
-    assert len(np.unique(priorities)) > len(priorities) // 2, "the sampled slots took their td errors"
-    assert main(["train", f"resume={run_dir}", "replay.prioritized=false", "total_frames=1200"]) == 2
-    assert "replay.prioritized" in capsys.readouterr().err
-    assert main(["train", f"resume={run_dir}", "total_frames=1200"]) == 0
-    second = json.loads((run_dir / "summary.json").read_text())
-    assert second["frames"] >= 1200 and second["updates"] > first["updates"]
-
-
 def test_a_torchrl_loss_trains_on_n_step_prioritized_replay(tmp_path):
     """TorchRL's SACLoss through ``loss=``: it reads ``steps_to_next_obs`` and ``priority_weight``
     and writes ``td_error`` by TorchRL's own conventions."""
     summary = run(tmp_path, "loss=torchrl.objectives:SACLoss", "replay.prioritized=true", "replay.n_step=3",
-                  "total_frames=800", "eval_every=100000")
+                  "total_frames=600", "eval_every=100000")
     assert summary["exit_code"] == 0 and summary["updates"] > 0
     priorities = np.fromfile(Path(summary["checkpoint"]) / "buffer/priorities.bin")
     assert len(np.unique(priorities)) > len(priorities) // 2

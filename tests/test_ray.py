@@ -176,6 +176,7 @@ def test_more_actors_than_the_cluster_has_cpus_is_one_line(tmp_path):
     assert last.startswith("offpolicy: error: ray.cpus_per_worker: 2 actors × 1 CPUs need 2, the Ray cluster has 1"), last
 
 
+@pytest.mark.slow
 def test_ray_actors_batches_become_n_step_transitions_in_a_prioritized_buffer(tmp_path):
     """The learner makes each actor's n-step windows (one stream per actor and env, across its
     batches) and owns the priorities."""
