@@ -1,3 +1,2 @@
 # Tensorboard event files under RUN_DIR/tb.
-log_every: 1000
-progress: true
+# Every field's default is in pipeline/config.py (LoggerConfig) and `offpolicy train --help`: set here what a deployment changes.
