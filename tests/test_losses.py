@@ -1015,6 +1015,7 @@ def test_compiled_learner_takes_the_eager_steps(kind):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
 
 
+@pytest.mark.slow
 def test_a_process_compiles_more_than_eight_losses(monkeypatch):
     """TorchRL wraps every loss's forward in one function, of which dynamo kept 8 compiled
     versions: the bench compiles 12 learners, and from the ninth on they ran eager."""

@@ -142,6 +142,7 @@ def test_resume_restores_counters_and_buffer(tmp_path):
     assert second["policy_version"] > first["policy_version"]
 
 
+@pytest.mark.slow  # the damaged-checkpoint resume is also in test_run_folder.py
 def test_resume_skips_a_damaged_checkpoint_and_a_failed_resume_changes_nothing(tmp_path, caplog, capsys):
     first = run(tmp_path, "total_frames=1200", "checkpoint_every=200", "eval_every=10000")
     run_dir = Path(first["run_dir"])
@@ -187,7 +188,7 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
 
 
-@pytest.mark.parametrize("loss", ["CrossQLoss", "IQLLoss", "REDQLoss"])
+@pytest.mark.parametrize("loss", [pytest.param("CrossQLoss", marks=pytest.mark.slow), "IQLLoss", "REDQLoss"])
 def test_more_torchrl_losses_train_and_evaluate_from_their_checkpoint(tmp_path, loss):
     """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built;
     REDQ registers a buffer at its first forward, which its checkpoint holds."""
@@ -246,6 +247,7 @@ def test_return_improves_over_random_policy(tmp_path, algo, sync):
     assert summary["eval_return_mean"] > -800, summary
 
 
+@pytest.mark.slow
 def test_sac_learns_pendulum_quickly(tmp_path):
     """The default suite's learning check: a uniform random policy scores about −1200."""
     summary = run(tmp_path, "algo.width=128", "total_frames=6000", "init_random_frames=1000", "eval_every=6000", "eval_episodes=5")

@@ -117,6 +117,7 @@ def test_nan_from_an_env_in_an_actor_stops_the_run_naming_it(tmp_path):
     assert "step 150" in summary["error"] and "collectors/guard.py" in stderr_of(proc)  # the actor's traceback
 
 
+@pytest.mark.slow
 def test_torchrl_ray_collector_stalls_with_endless_total_frames():
     """The TorchRL 0.14.1 defect our backend works around: ``RayCollector.start()`` with
     ``total_frames=-1`` writes one batch per actor into its Ray-hosted buffer, then nothing.

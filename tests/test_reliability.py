@@ -256,7 +256,8 @@ def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
     assert "SIGKILL" in summary["worker_failures"][0]["reason"]
 
 
-@pytest.mark.parametrize("fault, reason", [("kill", "failed to start"), ("stop", "did not start within 10 s")])
+@pytest.mark.parametrize("fault, reason", [("kill", "failed to start"),
+                                           pytest.param("stop", "did not start within 10 s", marks=pytest.mark.slow)])
 def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkeypatch, fault, reason):
     """TorchRL waits for every worker's start-up message: one SIGKILLed raised deep inside it,
     and one SIGSTOPped hung the learner for ever (Ctrl-C included)."""
@@ -268,6 +269,7 @@ def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkey
     assert not children()
 
 
+@pytest.mark.slow
 def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tmp_path):
     """Sync workers deliver in rounds: after a restart, the last round could wait on a worker the
     gate no longer admits, all frames already in the buffer. The run ended with exit 1 then, and
