@@ -6,6 +6,7 @@ algo:
   batch_size: 256
   width: 256
   depth: 2
+  loss_function: l2
   num_qvalue_nets: 2
   alpha_init: 1.0
   fixed_alpha: false
@@ -22,11 +23,14 @@ collector:
   frames_per_batch: 200
   backend: process
   non_finite: stop
+  nice: 0
+  share_model: true
   max_worker_restarts: 3
   timeout_s: 5.0
   batch_timeout_s: 60.0
 replay:
   capacity: 1000000
+  sample_ahead: 8
 logger:
   log_every: 1000
   progress: false
@@ -43,10 +47,11 @@ publish_every: 100
 eval_every: 10000
 eval_episodes: 10
 checkpoint_every: 20000
-run_dir: runs/learning/HalfCheetah-v5/sac-seed0
+run_dir: runs/learning-hc/HalfCheetah-v5/sac-seed0
 resume: ''
 loss: ''
 loss_kwargs: {}
 device: auto
 compile: false
+cuda_graphs: false
 threads: 0
