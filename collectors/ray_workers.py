@@ -9,7 +9,7 @@ are used and the loop over them is ours:
   stop; ``start()`` with a Ray-hosted buffer stalls the same way;
 - it waits on ``ray.wait`` without a timeout, so one hung actor blocks the learner forever;
 - after ``ray.shutdown()``, its ``__del__`` starts a new local Ray instance (Ray's auto-connect),
-  which hung the exit of the process here: ``RAY_ENABLE_AUTO_CONNECT=0`` turns that off.
+  which hung the process's exit: ``RAY_ENABLE_AUTO_CONNECT=0`` turns that off.
 
 One ``next()`` per actor is in flight at a time, claimed from the same insert gate that the
 process workers use, so the rate limiter and ``total_frames`` bound the actors as they bound the
