@@ -145,14 +145,14 @@ class RayWorkers:
         TorchRL's collector would start from the observation of its earlier reset, so that its
         first transition joined two episodes (seen with n-step windows, tests/test_ray.py)."""
         for worker, actor in enumerate(self.actors):
-            ref = actor.set_seed.remote(seed)
-            if not ray.wait([ref], timeout=self.batch_timeout)[0]:
-                raise WorkerFailure(worker, f"did not start within {self.batch_timeout:g} s", startup=True)
-            seed = self._fetch(worker, ref)
-            ref = actor.reset.remote()
-            if not ray.wait([ref], timeout=self.batch_timeout)[0]:
-                raise WorkerFailure(worker, f"did not reset within {self.batch_timeout:g} s", startup=True)
-            self._fetch(worker, ref)
+            seed = self._starting(worker, actor.set_seed.remote(seed), "start")
+            self._starting(worker, actor.reset.remote(), "reset")
+
+    def _starting(self, worker: int, ref, what: str):
+        """The value of a start-up call, waited for ``batch_timeout`` at most."""
+        if not ray.wait([ref], timeout=self.batch_timeout)[0]:
+            raise WorkerFailure(worker, f"did not {what} within {self.batch_timeout:g} s", startup=True)
+        return self._fetch(worker, ref)
 
     def batches(self):
         while True:

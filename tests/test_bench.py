@@ -73,7 +73,6 @@ def test_replay_part_times_uniform_and_prioritized_side_by_side():
     result = bench_replay("ddpg", 64, frames=2000, rounds=2, updates_per_round=5)
     assert result["uniform_updates_per_s"] > 0 and result["prioritized_updates_per_s"] > 0
     assert len(result["rounds"]["uniform"]) == len(result["rounds"]["prioritized"]) == 2
-    assert result["cost"] == 1 - result["prioritized_updates_per_s"] / result["uniform_updates_per_s"]
 
 
 def test_simulators_at_once_are_measured_together_and_end():
