@@ -27,6 +27,8 @@ class Algorithm:
     reads: frozenset[str]
     #: where the papers differ from TorchRL's defaults, the papers' choice, passed explicitly
     paper_settings: dict = field(default_factory=dict)
+    #: its ``algo.*`` values where they differ from ``AlgoConfig``'s defaults (its config group)
+    config: dict = field(default_factory=dict)
     #: SAC v1's state value V(s) beside the critics
     value_network: bool = False
     #: in the learning benchmark's grid and the bench's learner rows
@@ -48,10 +50,14 @@ ALGORITHMS: dict[str, Algorithm] = {
         # DDPG reads no critic count, delay or smoothing: one critic, an actor step every update
         Algorithm("ddpg", "losses:DDPGLoss", stochastic=False, reads=_SHARED | _NOISE,
                   # Lillicrap et al. 2015: a target actor (TorchRL's DDPGLoss bootstraps from the online one)
-                  paper_settings={"delay_actor": True}),
+                  paper_settings={"delay_actor": True},
+                  # fixed by DDPGLoss, written out so that the saved config says what ran
+                  config={"num_qvalue_nets": 1, "policy_delay": 1, "policy_noise": 0.0}),
         Algorithm("sac_v1", "losses:SACLoss", stochastic=True, reads=_SAC, value_network=True, benchmarked=False,
                   # Haarnoja et al. 2018: every critic on the whole batch, V the only target network
-                  paper_settings={"paper_v1": True, "delay_qvalue": False, "delay_actor": False}),
+                  paper_settings={"paper_v1": True, "delay_qvalue": False, "delay_actor": False},
+                  # α = 0.2 is the paper's reward scale 5 on most MuJoCo tasks (α = 1 / reward scale)
+                  config={"alpha_init": 0.2, "fixed_alpha": True}),
     )
 }
 ALGOS = tuple(ALGORITHMS)

@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from pipeline.algos import ALGORITHMS
 from pipeline.arguments import Parser, positive_int
 from pipeline.config import ConfigError, compose, field_docs
 
@@ -18,7 +19,10 @@ USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides
 
 def _train_help() -> str:
     rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
-    return "usage: offpolicy train [key=value ...]\n\nGroups: algo=sac|td3|ddpg|sac_v1\n\nFields:\n" + "\n".join(rows)
+    groups = [f"  algo={name:<23} {' '.join(f'algo.{k}={v!r}' for k, v in a.config.items()) or 'the defaults below'}"
+              for name, a in ALGORITHMS.items()]
+    return ("usage: offpolicy train [key=value ...]\n\nGroups (each algo option's own values):\n" + "\n".join(groups)
+            + "\n\nFields:\n" + "\n".join(rows))
 
 
 def _fail(message: str, code: int = 2) -> int:

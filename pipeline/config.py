@@ -1,13 +1,17 @@
-"""The run's configuration: a typed schema, Hydra YAML defaults from configs/, one-line errors.
+"""The run's configuration: a typed schema, composed by Hydra, one-line errors.
 
-Every field carries its documentation as the comment-free ``doc`` metadata, which
-``offpolicy train --help`` prints. Values come from ``configs/config.yaml`` and its groups,
-then from ``key=value`` overrides on the command line.
+The defaults live in one place, the dataclasses below: every field carries its value and its
+documentation (the ``doc`` metadata, which ``offpolicy train --help`` prints). Hydra's
+ConfigStore holds them as the groups' options, one ``algo`` option an entry of
+``pipeline.algos.ALGORITHMS`` (its own values over ``AlgoConfig``'s); ``configs/config.yaml``
+only chooses the options, and a YAML file under ``configs/<group>/`` adds one. Then come the
+``key=value`` overrides of the command line.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import importlib.util
 from dataclasses import dataclass, field
@@ -109,11 +113,11 @@ class LoggerConfig:
 
 @dataclass
 class TrainConfig:
-    algo: AlgoConfig = doc("algorithm hyperparameters (group configs/algo)", factory=AlgoConfig)
-    collector: CollectorConfig = doc("data collection (group configs/collector)", factory=CollectorConfig)
-    replay: ReplayConfig = doc("replay buffer (group configs/replay)", factory=ReplayConfig)
-    logger: LoggerConfig = doc("logging (group configs/logger)", factory=LoggerConfig)
-    ray: RayConfig = doc("the Ray backend, collector.backend=ray (group configs/ray)", factory=RayConfig)
+    algo: AlgoConfig = doc(f"algorithm hyperparameters (group algo: {', '.join(ALGOS)})", factory=AlgoConfig)
+    collector: CollectorConfig = doc("data collection (group collector)", factory=CollectorConfig)
+    replay: ReplayConfig = doc("replay buffer (group replay)", factory=ReplayConfig)
+    logger: LoggerConfig = doc("logging (group logger)", factory=LoggerConfig)
+    ray: RayConfig = doc("the Ray backend, collector.backend=ray (group ray)", factory=RayConfig)
     env: str = doc("gymnasium environment id with a Box action space", "Pendulum-v1")
     seed: int = doc("random seed of the learner, workers and evaluation", 0)
     total_frames: int = doc("environment frames to collect", 12_000)
@@ -157,12 +161,28 @@ def field_docs(cls: type = TrainConfig, prefix: str = "") -> list[tuple[str, Any
     return rows
 
 
+@functools.cache
+def _store() -> None:
+    """The dataclasses' defaults as Hydra's config nodes: the schema and each group's options."""
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    store.store(name="schema", node=TrainConfig)
+    for name, algorithm in ALGORITHMS.items():
+        store.store(group="algo", name=name, node=AlgoConfig(name=name, **algorithm.config))
+    for group, cls in _GROUPS.items():
+        if group != "algo":
+            store.store(group=group, name="default", node=cls)
+
+
 def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
-    """Defaults from configs/ (or a run's saved config.yaml), then overrides; validated."""
+    """The defaults and configs/config.yaml's choices (or a run's saved config.yaml), then
+    overrides; validated."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.errors import HydraException
 
+    _store()
     schema = OmegaConf.structured(TrainConfig)
     chosen = [AlgoConfig.name, *(o.partition("=")[2] for o in overrides if o.partition("=")[0] == "algo")][-1]
     if base is None and chosen in ALGOS:  # before Hydra, whose message names no algo
@@ -177,10 +197,11 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(_plain(overrides)))
         config: TrainConfig = OmegaConf.to_object(cfg)
     except HydraException as err:
+        if isinstance(err.__cause__, OmegaConfBaseException):  # a value the schema refuses
+            raise ConfigError(_omegaconf_message(err.__cause__)) from None
         raise ConfigError(_hydra_message(err)) from None
     except OmegaConfBaseException as err:
-        key = getattr(err, "full_key", None) or ""
-        raise ConfigError(f"{key}: {str(err).splitlines()[0]}" if key else str(err).splitlines()[0]) from None
+        raise ConfigError(_omegaconf_message(err)) from None
     validate(config)
     if base is not None:  # a resumed run's algo is the saved one
         _check_read(config.algo.name, overrides)
@@ -203,6 +224,11 @@ def _plain(overrides: list[str]) -> list[str]:
         if o.split("=", 1)[0] in ("algo", "collector", "replay", "logger", "ray"):
             raise ConfigError(f"{o.split('=', 1)[0]}: a resumed run keeps its configuration group")
     return overrides
+
+
+def _omegaconf_message(err: OmegaConfBaseException) -> str:
+    key = getattr(err, "full_key", None) or ""
+    return f"{key}: {str(err).splitlines()[0]}" if key else str(err).splitlines()[0]
 
 
 def _hydra_message(err: Exception) -> str:
