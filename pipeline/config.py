@@ -137,7 +137,7 @@ class TrainConfig:
         "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "
         "(Inductor's cudagraph trees)", False
     )
-    threads: int = doc("torch threads of the learner; 0: measured while it runs, 1 or as many as the process had, whichever updates faster (a compiled or GPU learner keeps the process's)", 0)
+    threads: int = doc("torch threads of the learner; 0: measured while it runs, 1 or as many as the process had, whichever updates faster (a GPU learner keeps the process's)", 0)
 
 
 _GROUPS = {

@@ -172,8 +172,8 @@ class TrainingRun:
         shutil.rmtree(self.fault_dir, ignore_errors=True)
         self.fault_dir.mkdir()
         self.threads = cfg.threads or torch.get_num_threads()
-        # threads=0 adapts between 1 and the process's count; a compiled or GPU learner keeps its own.
-        adaptive = not cfg.threads and not cfg.compile and self.learner.device.type == "cpu" and self.threads > 1
+        # threads=0 adapts between 1 and the process's count; a GPU learner keeps its own.
+        adaptive = not cfg.threads and self.learner.device.type == "cpu" and self.threads > 1
         self.tuner = ThreadTuner([self.threads, 1] if adaptive else [self.threads])
         log.info("learner threads: %s", f"measured, 1 to {self.threads} (threads=N fixes it)" if adaptive else self.threads)
         self.stats = SessionStats(self.progress.frames, self.learner.updates, cfg.total_frames)

@@ -59,3 +59,33 @@ def test_a_count_set_elsewhere_is_put_back_before_the_next_update():
     torch.set_num_threads(2)
     tuner.run(_update({1: 0.0, 2: 0.0}), None)
     assert torch.get_num_threads() == 1
+
+
+def _cpu_s_by_thread() -> dict[int, float]:
+    import psutil
+
+    return {t.id: t.user_time + t.system_time for t in psutil.Process().threads()}
+
+
+@pytest.mark.skipif(torch.get_num_threads() < 2, reason="one intra-op thread: nothing to tune")
+def test_a_compiled_learner_runs_on_the_count_set_after_it_compiled():
+    """The tuner takes a compiled learner off a second thread that only spins on a busy machine:
+    the compiled kernels must not keep the count they were compiled at."""
+    import threading
+
+    from pipeline.bench import make_bench_learner, synthetic_batch
+
+    torch.set_num_threads(2)
+    learner = make_bench_learner("sac", "ours", True, torch.device("cpu"), width=64)
+    batch = synthetic_batch(256, torch.device("cpu"))
+    for _ in range(3):  # compiled at 2 threads, forward and backward
+        learner.update(batch)
+    torch.set_num_threads(1)
+    learner.update(batch)
+    before = _cpu_s_by_thread()
+    for _ in range(100):
+        learner.update(batch)
+    after = _cpu_s_by_thread()
+    main = threading.get_native_id()
+    others = sum(after[t] - before.get(t, 0.0) for t in after if t != main)
+    assert others < 0.1 * (after[main] - before[main]), f"other threads ran {others:.2f} s at 1 thread"
