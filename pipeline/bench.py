@@ -16,6 +16,8 @@
 5. ``ray`` (with ``.[ray]``): the same SAC run with ``collector.backend=ray`` beside the process
    backend, and the learner's data cost per update of the two Ray designs: extending its own
    buffer with the batches the actors return, or sampling a Ray-hosted buffer they extend.
+6. ``peers``: SAC at UTD 1 by Stable-Baselines3, SBX and TorchRL's sota script, then ours with
+   the defaults (pipeline/peers.py).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
 from pipeline.learner import Learner, build_loss
+from pipeline.peers import bench_peers
+from pipeline.peers import markdown as peers_markdown
 from pipeline.simulator import simulate, simulate_together
 
 OBS_DIM, ACT_DIM = 17, 6
@@ -608,7 +612,8 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 
 
 #: What ``--parts`` takes.
-PARTS = {"simulator", "collection", "learner", "replay", "end_to_end", "ray", "startup", "checkpoint", "under-load"}
+PARTS = {"simulator", "collection", "learner", "replay", "end_to_end", "ray", "startup", "checkpoint", "under-load",
+         "peers"}
 
 
 def _e2e_frames(text: str) -> int:
@@ -734,6 +739,12 @@ def _under_load_part(args, report: dict, sections: list) -> None:
                         for r in loaded))
 
 
+def _peers_part(args, report: dict, sections: list) -> None:
+    """Stable-Baselines3, SBX, TorchRL's sota script and ours, one after the other."""
+    report["peers"] = peers = bench_peers(args.env, args.peer_steps, args.peer_frames, args.sota_sac)
+    sections.append(peers_markdown(peers))
+
+
 def _startup_part(args, report: dict, sections: list) -> None:
     """Seconds until every worker reports ready, for 1 to 8 workers."""
     report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
@@ -759,6 +770,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
                         help="comma-separated; also replay (updates/s with uniform and prioritized replay), "
+                             "peers (SB3, SBX, TorchRL's sota SAC and ours with the defaults), "
+                             "under-load (the default job alone and beside busy processes), "
                              "ray (the Ray backend, needs .[ray]), startup (workers' "
                              "start-up time), checkpoint (a checkpoint's write, verify and restore time)")
     parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
@@ -772,6 +785,12 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--e2e-frames", type=_e2e_frames, default=None,
                         help=f"frames of each end-to-end run (default {E2E_FRAMES:,}; --quick 1,000): a longer run "
                              "pays its start-up over more frames")
+    parser.add_argument("--peer-steps", type=positive_int, default=2000,
+                        help="the peers part: updates each peer is timed over (TorchRL's script: the difference of its two runs)")
+    parser.add_argument("--peer-frames", type=positive_int, default=24_000,
+                        help="the peers part: frames of our run with the defaults (its steady rate is between the quarter marks)")
+    parser.add_argument("--sota-sac", default=None,
+                        help="the peers part: a folder with TorchRL's sota-implementations/sac (sac.py, utils.py, config.yaml)")
     parser.add_argument("--md", help="write the tables to this Markdown file")
     parser.add_argument("--plot", help="write the bar charts to this PNG file")
     args = parser.parse_args(argv)
@@ -802,6 +821,8 @@ def main(argv: list[str]) -> int:
         _ray_part(args, e2e_frames, report, sections)
     if "under-load" in parts:
         _under_load_part(args, report, sections)
+    if "peers" in parts:
+        _peers_part(args, report, sections)
     if "startup" in parts:
         _startup_part(args, report, sections)
     if "checkpoint" in parts:

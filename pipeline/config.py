@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import importlib
 import importlib.util
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -24,6 +25,9 @@ from omegaconf.errors import OmegaConfBaseException
 from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
 from pipeline.algos import ALGORITHMS, ALGOS
+from pipeline.machine import choose_defaults
+
+log = logging.getLogger("offpolicy")
 
 #: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
 CONFIG_DIR = next(
@@ -62,10 +66,10 @@ class AlgoConfig:
 
 @dataclass
 class CollectorConfig:
-    workers: int = doc("collector worker processes", 2)
-    envs_per_worker: int = doc("environments batched inside each worker (gymnasium vector env)", 1)
+    workers: int = doc("collector worker processes; 0: one per 8 cores, at least one (pipeline/machine.py says why)", 0)
+    envs_per_worker: int = doc("environments batched inside each worker (gymnasium vector env); 0: 16", 0)
     sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
-    frames_per_batch: int = doc("frames each worker collects between two learner turns", 200)
+    frames_per_batch: int = doc("frames each worker collects between two learner turns (a multiple of envs_per_worker)", 256)
     backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     nice: int = doc(
@@ -132,7 +136,9 @@ class TrainConfig:
     loss: str = doc("custom loss class 'package.module:Class' (a torchrl LossModule)", "")
     loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
-    compile: bool = doc("torch.compile the loss forward", False)
+    compile: Optional[bool] = doc(
+        "torch.compile the loss forward; null: on a CPU learner when the run has 20,000 updates or more", None
+    )
     cuda_graphs: bool = doc(
         "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "
         "(Inductor's cudagraph trees)", False
@@ -196,6 +202,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             cfg = OmegaConf.merge(schema, OmegaConf.load(base))
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(_plain(overrides)))
         config: TrainConfig = OmegaConf.to_object(cfg)
+        chosen = choose_defaults(config, _on_cuda(config.device))
     except HydraException as err:
         if isinstance(err.__cause__, OmegaConfBaseException):  # a value the schema refuses
             raise ConfigError(_omegaconf_message(err.__cause__)) from None
@@ -203,6 +210,8 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     except OmegaConfBaseException as err:
         raise ConfigError(_omegaconf_message(err)) from None
     validate(config)
+    if chosen:
+        log.info(chosen)
     if base is not None:  # a resumed run's algo is the saved one
         _check_read(config.algo.name, overrides)
     return config

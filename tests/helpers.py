@@ -20,8 +20,10 @@ SUMMARY_KEYS = {
     "updates_per_s", "utd_ratio", "eval_return_mean", "eval_return_std", "learner_threads",
     "updates_per_s_learning", "updates_per_s_steady", "env_frames_per_s_steady",
 }
-#: Small networks and short runs: past learning_starts, so updates really run.
-FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200"]
+#: Small networks and short runs: past learning_starts, so updates really run. Two workers of one
+#: env each, whatever the machine would choose: the tests kill, stop and restart workers.
+FAST = ["algo.width=64", "init_random_frames=400", "eval_episodes=2", "logger.progress=false", "logger.log_every=200",
+        "collector.workers=2", "collector.envs_per_worker=1", "collector.frames_per_batch=200", "compile=false"]
 
 
 def run(tmp_path: Path, *overrides: str, name: str = "run") -> dict:

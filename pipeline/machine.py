@@ -1,0 +1,55 @@
+"""The defaults a machine chooses: the collection shape and compilation, from its core count.
+
+At UTD 1 the learner is the bottleneck (a SAC update costs about 10 ms of a 2-core CPU, a
+vectorised env frame a small fraction of a millisecond), so the collection should take as
+little of the learner's CPU as it can. Each step of a TorchRL collector costs about a
+millisecond of its own whatever its batch, and every wake-up of a worker takes a core from one
+of the learner's threads at an OpenMP barrier; one worker stepping a vector env of 16 pays
+that once for 16 frames (docs/performance.md, "The default shape"). More workers help only
+where collection is the bottleneck, on machines with cores to spare.
+
+Compilation pays from the updates it speeds up, and costs its time at the start: it is chosen
+on a CPU learner when the run has the updates to earn that back. The learner's threads are
+measured while it runs (``threads=0``, pipeline/threads.py). Every choice is a field set to 0
+(or null) by default; a value given on the command line is kept.
+"""
+
+from __future__ import annotations
+
+import os
+
+#: Envs one worker steps as a vector env when ``collector.envs_per_worker=0``.
+ENVS_PER_WORKER = 16
+#: Cores per worker when ``collector.workers=0``: one worker up to 15 cores, two from 16.
+CORES_PER_WORKER = 8
+#: Updates a run needs before ``compile=null`` compiles a CPU learner: its compilation (about
+#: 20 s on 2 cores without Inductor's cache, 6 s with it) is paid back by the 1.5-3 ms it saves
+#: an update after about 10,000 updates (docs/performance.md, "The default shape").
+COMPILE_UPDATES = 20_000
+
+
+def cores() -> int:
+    """The cores this process may run on (its affinity, not the machine's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def choose_defaults(cfg, on_cuda: bool) -> str:
+    """Fill ``cfg``'s machine-chosen fields (``collector.workers=0``, ``collector.envs_per_worker=0``,
+    ``compile=null``) in place; returns the one line that says what was chosen, empty if nothing."""
+    chosen = []
+    collector = cfg.collector
+    if collector.workers == 0:
+        collector.workers = max(1, cores() // CORES_PER_WORKER)
+        chosen.append(f"collector.workers={collector.workers}")
+    if collector.envs_per_worker == 0:
+        collector.envs_per_worker = ENVS_PER_WORKER
+        chosen.append(f"collector.envs_per_worker={collector.envs_per_worker}")
+    if cfg.compile is None:
+        updates = max(0, cfg.total_frames - max(cfg.init_random_frames, cfg.algo.batch_size)) * cfg.utd_ratio
+        cfg.compile = not on_cuda and updates >= COMPILE_UPDATES
+        chosen.append(f"compile={str(cfg.compile).lower()}")
+    if not chosen:
+        return ""
+    return (f"chosen for {cores()} cores{' and a GPU learner' if on_cuda else ''}: {' '.join(chosen)} "
+            f"(each can be set on the command line)")
+

@@ -1,0 +1,157 @@
+"""``offpolicy bench --parts peers``: SAC at UTD 1 by the libraries a speed-minded user would
+pick instead, then ours with its defaults, one after the other on the same machine.
+
+Each runs in its own subprocess (its own threads, imports and memory) with the same sizes: B=256,
+256 × 256 actor and critics, one update per env step, learning from the 1,000th frame. Each is
+timed after learning starts, as its loop allows:
+
+- Stable-Baselines3 and SBX (``pip install 'offpolicy[bench,sbx]'``): a first ``learn`` warms up
+  (random steps, the first updates, SBX's JIT compilation), a second one is timed.
+- TorchRL's ``sota-implementations/sac/sac.py`` (the folder given by ``--sota-sac``, run from a
+  copy with its own defaults: 8 envs in a ParallelEnv): it prints no rate, so it runs twice with
+  different lengths, and the rate is the difference of their updates over the difference of
+  their wall times (start-up and warm-up cancel).
+- ours: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
+  (between its quarter marks).
+
+A peer that is not installed, or not given, is skipped with its reason.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+#: Random frames before the first update, for every peer.
+LEARNING_STARTS = 1000
+
+#: Run in a subprocess as ``python -c`` with the library, env id and step count as arguments:
+#: a warm-up ``learn`` then a timed one; prints one JSON line.
+_STABLE_BASELINES = """
+import json, sys, time, warnings
+warnings.filterwarnings("ignore")
+library, env_id, steps, starts = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+if library == "sbx":
+    import os
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+try:
+    SAC = __import__("sbx" if library == "sbx" else "stable_baselines3", fromlist=["SAC"]).SAC
+except ImportError as err:
+    print(json.dumps({"skipped": f"not installed ({err.name}): pip install 'offpolicy[bench,sbx]'"}))
+    sys.exit(0)
+model = SAC("MlpPolicy", env_id, learning_starts=starts, batch_size=256, train_freq=1, gradient_steps=1,
+            learning_rate=3e-4, policy_kwargs={"net_arch": [256, 256]}, seed=0, verbose=0,
+            **({} if library == "sbx" else {"device": "cpu"}))
+model.learn(starts + steps // 2)  # random frames, then updates (and SBX's compilation)
+start = time.perf_counter()
+model.learn(steps, reset_num_timesteps=False)
+print(json.dumps({"updates_per_s": steps / (time.perf_counter() - start)}))
+"""
+
+
+def stable_baselines(library: str, env_id: str, steps: int) -> dict:
+    """Stable-Baselines3 (``sb3``) or SBX (``sbx``) SAC: updates/s after learning starts."""
+    out = subprocess.run([sys.executable, "-c", _STABLE_BASELINES, library, env_id, str(steps), str(LEARNING_STARTS)],
+                         capture_output=True, text=True, timeout=3600)
+    if out.returncode:
+        return {"skipped": f"failed (exit {out.returncode}): {_last_line(out.stderr)}"}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
+    """TorchRL's sota SAC script: runs of ``frames`` and 2 × ``frames`` (in thousands, its batch),
+    updates/s from their difference."""
+    if not folder:
+        return {"skipped": "no --sota-sac folder given (pytorch/rl's sota-implementations/sac)"}
+    if not (Path(folder) / "sac.py").is_file():
+        return {"skipped": f"--sota-sac {folder!r} has no sac.py"}
+    short = max(1000, round(frames / 1000) * 1000) + LEARNING_STARTS
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / "sac"
+        shutil.copytree(folder, copy)
+        for total in (short, 2 * short - LEARNING_STARTS):
+            start = time.perf_counter()
+            out = subprocess.run(
+                [sys.executable, "sac.py", f"env.name={env_id}", f"collector.total_frames={total}",
+                 f"collector.init_random_frames={LEARNING_STARTS}", "logger.backend=", "logger.eval_iter=1000000000"],
+                cwd=copy, capture_output=True, text=True, timeout=3600,
+            )
+            if out.returncode:
+                return {"skipped": f"sac.py failed (exit {out.returncode}): {_last_line(out.stderr)}"}
+            # every batch trains, from the one that reaches init_random_frames: one update a frame
+            runs[total] = time.perf_counter() - start
+    (u1, t1), (u2, t2) = sorted(runs.items())
+    return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()}}
+
+
+def ours(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict:
+    """``offpolicy train`` with the defaults (no evaluation): steady updates/s, and the shape the
+    defaults chose."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "run"
+        out = subprocess.run(
+            [sys.executable, "-m", "pipeline", "train", f"env={env_id}", f"total_frames={frames}",
+             f"init_random_frames={LEARNING_STARTS}", f"eval_every={10 * frames}", f"checkpoint_every={10 * frames}",
+             f"run_dir={run_dir}", "logger.progress=false", *overrides],
+            capture_output=True, text=True, timeout=3600,
+        )
+        if out.returncode:
+            return {"skipped": f"offpolicy train failed (exit {out.returncode}): {_last_line(out.stderr)}"}
+        summary = json.loads((run_dir / "summary.json").read_text())
+        saved = OmegaConf.load(run_dir / "config.yaml")
+    keys = ("updates_per_s_learning", "learner_threads_used", "policy_lag_mean")
+    return {"updates_per_s": summary["updates_per_s_steady"], **{k: summary[k] for k in keys},
+            "workers": saved.collector.workers, "envs_per_worker": saved.collector.envs_per_worker, "compile": saved.compile}
+
+
+def _last_line(text: str) -> str:
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1][:300] if lines else "no output"
+
+
+#: The ratios the speed issue asks of the defaults, by peer.
+TARGETS = {"sbx": 1.25, "sb3": 2.0, "torchrl_sota": 3.0}
+NAMES = {"sbx": "SBX (JAX)", "sb3": "Stable-Baselines3", "torchrl_sota": "TorchRL sota-implementations/sac/sac.py"}
+
+
+def bench_peers(env_id: str, steps: int, frames: int, sota_folder: str | None) -> dict:
+    """Every peer, then ours; the ratios of ours to each."""
+    report = {
+        "env": env_id,
+        "sb3": stable_baselines("sb3", env_id, steps),
+        "sbx": stable_baselines("sbx", env_id, steps),
+        "torchrl_sota": torchrl_sota(sota_folder, env_id, steps),
+        "ours": ours(env_id, frames),
+    }
+    rate = report["ours"].get("updates_per_s")
+    for peer in TARGETS:
+        other = report[peer].get("updates_per_s")
+        report[peer]["ours_over_it"] = rate / other if rate and other else None
+    return report
+
+
+def markdown(report: dict) -> str:
+    rows = [f"SAC on {report['env']} at UTD 1, B=256, 256 × 256, updates/s after learning starts, one after the other:",
+            "", "| | updates/s | ours ÷ it | target |", "|---|---|---|---|"]
+    ours_row = report["ours"]
+    shape = (f" ({ours_row['workers']} × {ours_row['envs_per_worker']} envs, compile={str(ours_row['compile']).lower()})"
+             if "workers" in ours_row else "")
+    rows.append(f"| ours, defaults{shape} | {_rate(ours_row)} | – | |")
+    for peer, target in TARGETS.items():
+        r = report[peer]
+        ratio = f"{r['ours_over_it']:.2f}×" if r.get("ours_over_it") else "–"
+        met = "" if not r.get("ours_over_it") else " (met)" if r["ours_over_it"] >= target else " (not met)"
+        rows.append(f"| {NAMES[peer]} | {_rate(r)} | {ratio} | ≥ {target}×{met} |")
+    return "\n".join(rows)
+
+
+def _rate(row: dict) -> str:
+    return f"{row['updates_per_s']:.1f}" if "updates_per_s" in row else f"skipped: {row['skipped']}"

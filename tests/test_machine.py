@@ -1,0 +1,67 @@
+"""The defaults the machine chooses: the collection shape from the core count, compilation from
+the run's length and device; a value given is kept, and the start-up line says what was chosen."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+from omegaconf import OmegaConf
+
+import pipeline.machine as machine
+from pipeline.config import ConfigError, compose
+from tests.helpers import run
+
+
+@pytest.mark.parametrize("cores, workers", [(1, 1), (2, 1), (15, 1), (16, 2), (64, 8)])
+def test_the_shape_follows_the_core_count(monkeypatch, cores, workers):
+    monkeypatch.setattr(machine, "cores", lambda: cores)
+    cfg = compose([])
+    assert (cfg.collector.workers, cfg.collector.envs_per_worker) == (workers, machine.ENVS_PER_WORKER)
+    assert cfg.collector.frames_per_batch % cfg.collector.envs_per_worker == 0
+
+
+@pytest.mark.parametrize("frames, compiled", [(12_000, False), (20_000, False), (21_000, True), (1_000_000, True)])
+def test_a_cpu_learner_compiles_when_the_run_is_long_enough(frames, compiled):
+    assert compose([f"total_frames={frames}", "device=cpu"]).compile is compiled
+
+
+def test_the_updates_counted_are_the_runs_own():
+    """Half an update a frame halves the updates that pay for the compilation."""
+    assert compose(["total_frames=30000", "utd_ratio=0.5", "device=cpu"]).compile is False
+    assert compose(["total_frames=30000", "init_random_frames=15000", "device=cpu"]).compile is False
+
+
+def test_values_given_are_kept(caplog):
+    with caplog.at_level(logging.INFO, logger="offpolicy"):
+        cfg = compose(["collector.workers=3", "collector.envs_per_worker=2", "compile=false", "total_frames=500000"])
+    assert (cfg.collector.workers, cfg.collector.envs_per_worker, cfg.compile) == (3, 2, False)
+    assert not [r for r in caplog.records if "chosen for" in r.getMessage()]
+
+
+def test_the_choices_are_said_in_one_line(monkeypatch, caplog):
+    monkeypatch.setattr(machine, "cores", lambda: 2)
+    with caplog.at_level(logging.INFO, logger="offpolicy"):
+        compose(["collector.workers=2", "total_frames=50000", "device=cpu"])
+    lines = [r.getMessage() for r in caplog.records if "chosen for" in r.getMessage()]
+    assert lines == ["chosen for 2 cores: collector.envs_per_worker=16 compile=true (each can be set on the command line)"]
+
+
+@pytest.mark.parametrize("override, field", [
+    ("collector.workers=-1", "collector.workers"),
+    ("collector.envs_per_worker=-2", "collector.envs_per_worker"),
+    ("collector.frames_per_batch=100", "collector.frames_per_batch"),  # not whole steps of the 16 envs
+])
+def test_bad_values_still_name_their_field(override, field):
+    with pytest.raises(ConfigError, match=f"^{field}"):
+        compose([override])
+
+
+def test_the_default_shape_trains_and_the_run_folder_keeps_the_choices(tmp_path):
+    """The choices are written to config.yaml, so a resume on another machine keeps the shape."""
+    summary = run(tmp_path, "collector.workers=0", "collector.envs_per_worker=0", "collector.frames_per_batch=256",
+                  "compile=null", "total_frames=1600")
+    assert summary["exit_code"] == 0 and summary["updates"] >= 1000
+    saved = OmegaConf.load(tmp_path / "run" / "config.yaml")
+    assert (saved.collector.workers, saved.collector.envs_per_worker, saved.compile) == (
+        max(1, machine.cores() // machine.CORES_PER_WORKER), machine.ENVS_PER_WORKER, False)
