@@ -387,44 +387,47 @@ def settle(seconds: float = 2.0) -> None:
 
 
 def bench_end_to_end(
-    env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int = 1,
-    compile: bool = False, workers: int | None = None,
+    env_id: str, frames: int, learner_rate: float, backend: str = "process", envs_per_worker: int | None = None,
+    compile: bool | None = None, workers: int | None = None,
 ) -> dict:
     """A real SAC run at UTD 1 (warm-up of one batch only), against the learner-only rate, and
     against the learner alone right before and right after it on the run's threads: this
-    machine's speed drifts within a minute, and their mean brackets the run. With one env per
-    worker (the default), TorchRL's per-step cost, about 0.9 ms of worker CPU a frame here, is
-    taken from the learner's cores; ``envs_per_worker`` > 1 spreads it over a batch of envs.
-    ``workers``: the collector's, the config's default (2) when None.
-    ``compile``: the compiled learner, against the compiled learner alone (its compilation, a
-    few seconds from Inductor's cache, counts in the run). The steady rates, over the middle half
-    of the frames, leave out the start-up, the compilation and the last batches, which the learner
-    trains with the workers stopped: the learner alone and Stable-Baselines3 are timed after
-    their warm-up too."""
+    machine's speed drifts within a minute, and their mean brackets the run.
+    ``workers``, ``envs_per_worker``, ``compile``: the config's defaults (the machine's choice,
+    pipeline/machine.py) when None; a given ``envs_per_worker`` takes the default
+    frames_per_batch rounded up to whole steps. A compiled run is compared with the compiled
+    learner alone (its compilation, a few seconds from Inductor's cache, counts in the run). The
+    steady rates, over the middle half of the frames, leave out the start-up, the compilation and
+    the last batches, which the learner trains with the workers stopped: the learner alone and
+    Stable-Baselines3 are timed after their warm-up too."""
     from pipeline.config import CollectorConfig, compose
     from pipeline.train import train
 
-    settle()
-    before = _learner_alone(torch.get_num_threads(), compile)  # the threads train() takes under threads=0
-    default_fpb = CollectorConfig().frames_per_batch
-    fpb = -(-default_fpb // envs_per_worker) * envs_per_worker  # the default, rounded up to whole steps
+    shape = [f"collector.workers={workers}"] if workers else []
+    if envs_per_worker:
+        fpb = -(-CollectorConfig().frames_per_batch // envs_per_worker) * envs_per_worker
+        shape += [f"collector.envs_per_worker={envs_per_worker}", f"collector.frames_per_batch={fpb}"]
+    if compile is not None:
+        shape.append(f"compile={str(compile).lower()}")
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = compose([*([f"collector.workers={workers}"] if workers else []),
+        cfg = compose([*shape,
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
-            f"collector.backend={backend}", f"collector.envs_per_worker={envs_per_worker}",
-            f"collector.frames_per_batch={fpb}", f"compile={str(compile).lower()}",
+            f"collector.backend={backend}",
         ])
+        settle()
+        before = _learner_alone(torch.get_num_threads(), cfg.compile)  # the threads train() takes under threads=0
         summary = train(cfg)
     keys = ("env_frames_per_s", "updates_per_s", "updates_per_s_learning", "env_frames_per_s_steady",
             "updates_per_s_steady", "utd_ratio", "weight_push_ms_median", "weight_push_ms_p95", "policy_lag_mean",
             "learner_threads")
-    result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers, "envs_per_worker": envs_per_worker,
-              "frames_per_batch": fpb, "compiled": compile, "frames": frames, **{k: summary[k] for k in keys},
+    result = {"env": env_id, "backend": backend, "workers": cfg.collector.workers,
+              "envs_per_worker": cfg.collector.envs_per_worker, "frames_per_batch": cfg.collector.frames_per_batch,
+              "compiled": cfg.compile, "frames": frames, **{k: summary[k] for k in keys},
               "learner_only_updates_per_s": learner_rate}
     result["fraction_of_learner_only"] = summary["updates_per_s"] / learner_rate
     settle()
-    after = _learner_alone(summary["learner_threads"], compile)
+    after = _learner_alone(summary["learner_threads"], cfg.compile)
     result["learner_only_before_updates_per_s"] = before
     result["learner_only_same_threads_updates_per_s"] = after
     result["fraction_of_learner_only_same_threads"] = summary["updates_per_s"] / after
@@ -434,17 +437,11 @@ def bench_end_to_end(
     return result
 
 
-#: The end-to-end runs' batched collector shape, (workers, envs per worker): one worker stepping a
-#: vector env of 64. At 2 x 32 the compiled learner ran 14% faster over the whole run than at
-#: 2 x 4, and 17% over the middle half (5 interleaved pairs, 8,000 frames): each frame costs the
-#: workers less of the learner's cores. One worker of 64 costs them less again (one process, one
-#: burst a step): compiled, 2 interleaved rounds, the middle half ran at 97% and 151% (a slow
-#: reading of the learner alone) of the learner alone against 92% and 89% at 2 x 32, with a
-#: policy lag of 2.4 versions against 4.0; eager, 92% and 90% against 92% and 92%.
+#: The end-to-end runs' hand-tuned shape beside the defaults, (workers, envs per worker): one
+#: worker stepping a vector env of 64, the fewest wake-ups a frame (docs/performance.md).
 BATCHED_SHAPE = (1, 64)
-#: Frames of a full run's end-to-end runs. The start-up (the workers' 3.5 s, a compilation's 2.9 s)
-#: took 10-20% of a run of 8,000 frames: over 40,000 (4-7 min here) a whole run's rate is what a
-#: long training sees, and the compiled 1 x 64 run read 90% of the learner alone.
+#: Frames of a full run's end-to-end runs: long enough that the start-up (the workers', a
+#: compilation) is a small part of the run, so that a whole run's rate is what a long training sees.
 E2E_FRAMES = 40_000
 
 
@@ -633,11 +630,14 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
     collection: list[CollectionResult] = []
     report["simulator_steps_per_s"] = simulator = simulator_limit(args.env, 1.0 if args.quick else 3.0)
     if "collection" in parts:
-        grid = [(1, 1, False), (1, 64, False), (2, 32, False)]
+        from pipeline.config import compose
+
+        default = compose([f"env={args.env}"]).collector  # the shape this machine's defaults choose
+        grid = [(default.workers, default.envs_per_worker, default.sync), (1, 1, False), (1, 64, False), (2, 32, False)]
         if not args.quick:
             grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
                      (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
-        for workers, envs, sync in grid:
+        for workers, envs, sync in dict.fromkeys(grid):
             collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
         report["collection"] = [asdict(r) for r in collection]
     sections.append(collection_markdown(simulator, collection))
@@ -676,15 +676,19 @@ def _replay_part(args, algos: list[str], report: dict, sections: list) -> None:
 
 def _end_to_end_part(args, results: list[LearnerResult], e2e_frames: int, report: dict, sections: list) -> None:
     """Whole runs at UTD 1, in each set-up, beside Stable-Baselines3 (full runs)."""
+    from pipeline.config import compose
+
     def rate(compiled: bool) -> float:
         key = ("sac", "ours", compiled, 256, str(_learner_device()))
         ours = [r for r in results if (r.algo, r.impl, r.compiled, r.batch_size, r.device) == key]
         return ours[0].updates_per_s if ours else float("nan")
 
-    setups = {"end_to_end": {}}
+    # the defaults, as compose chooses them for a run of this length (pipeline/machine.py)
+    default_compile = compose([f"env={args.env}", f"total_frames={e2e_frames}", "init_random_frames=256"]).compile
+    setups = {"end_to_end": {"compile": default_compile}}
     if not args.quick:
         workers, envs = BATCHED_SHAPE
-        setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs}
+        setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs, "compile": False}
         setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
     # Stable-Baselines3 right before the runs and after each round of them (full runs only,
     # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.

@@ -1,12 +1,13 @@
 """The defaults a machine chooses: the collection shape and compilation, from its core count.
 
-At UTD 1 the learner is the bottleneck (a SAC update costs about 10 ms of a 2-core CPU, a
-vectorised env frame a small fraction of a millisecond), so the collection should take as
-little of the learner's CPU as it can. Each step of a TorchRL collector costs about a
-millisecond of its own whatever its batch, and every wake-up of a worker takes a core from one
-of the learner's threads at an OpenMP barrier; one worker stepping a vector env of 16 pays
-that once for 16 frames (docs/performance.md, "The default shape"). More workers help only
-where collection is the bottleneck, on machines with cores to spare.
+At UTD 1 the learner is the bottleneck: a SAC update costs far more CPU than collecting the
+frame it is owed from a vector env. So the collection should take as little of the learner's
+CPU as it can. Each step of a TorchRL collector has a fixed cost whatever its batch, and every
+wake-up of a worker takes a core from one of the learner's threads at an OpenMP barrier; one
+worker stepping a vector env pays that once for all its envs. 16 envs run as fast as 64 within
+the machine's drift and keep four times the steps per env in a run (docs/performance.md, "The
+default shape"). More workers help only where collection is the bottleneck, on machines with
+cores to spare.
 
 Compilation pays from the updates it speeds up, and costs its time at the start: it is chosen
 on a CPU learner when the run has the updates to earn that back. The learner's threads are
@@ -22,9 +23,8 @@ import os
 ENVS_PER_WORKER = 16
 #: Cores per worker when ``collector.workers=0``: one worker up to 15 cores, two from 16.
 CORES_PER_WORKER = 8
-#: Updates a run needs before ``compile=null`` compiles a CPU learner: its compilation (about
-#: 20 s on 2 cores without Inductor's cache, 6 s with it) is paid back by the 1.5-3 ms it saves
-#: an update after about 10,000 updates (docs/performance.md, "The default shape").
+#: Updates a run needs before ``compile=null`` compiles a CPU learner: twice as many as pay back
+#: a compilation without Inductor's cache (docs/performance.md, "The default shape").
 COMPILE_UPDATES = 20_000
 
 

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from pipeline.cli import main
+from pipeline.config import compose
 
 
 @pytest.mark.slow
@@ -23,7 +24,10 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
-    assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"], e2e["frames"]) == (2, 1, 200, 1200)
+    default = compose([]).collector  # the machine's choice (pipeline/machine.py)
+    assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"], e2e["frames"]) == (
+        default.workers, default.envs_per_worker, default.frames_per_batch, 1200)
+    assert e2e["compiled"] is False  # 944 updates: too few to pay for a compilation
     assert e2e["learner_threads"] >= 1 and e2e["learner_only_same_threads_updates_per_s"] > 0
     assert e2e["learner_only_before_updates_per_s"] > 0 and e2e["fraction_of_learner_only_around"] > 0
     assert e2e["updates_per_s_steady"] > 0 and e2e["fraction_of_learner_only_around_steady"] > 0

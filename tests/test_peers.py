@@ -1,0 +1,53 @@
+"""``offpolicy bench --parts peers``: each peer measured or skipped with its reason, and the
+ratios of ours to each against the speed targets."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+
+from pipeline import peers
+
+SOTA = peers.Path(__file__).resolve().parents[2] / "shared" / "anchors" / "torchrl-sota-sac"
+
+
+def test_the_sota_script_is_skipped_without_its_folder(tmp_path):
+    assert "--sota-sac" in peers.torchrl_sota(None, "Pendulum-v1", 1000)["skipped"]
+    assert "has no sac.py" in peers.torchrl_sota(str(tmp_path), "Pendulum-v1", 1000)["skipped"]
+
+
+@pytest.mark.parametrize("library, module", [("sb3", "stable_baselines3"), ("sbx", "sbx")])
+def test_a_library_not_installed_is_skipped_with_how_to_install_it(library, module):
+    if importlib.util.find_spec(module) is not None:
+        pytest.skip(f"{module} is installed here")
+    assert "pip install 'offpolicy[bench,sbx]'" in peers.stable_baselines(library, "Pendulum-v1", 100)["skipped"]
+
+
+def test_the_table_gives_each_ratio_against_its_target():
+    report = {"env": "HalfCheetah-v5",
+              "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
+              "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}
+    for peer in peers.TARGETS:
+        other = report[peer].get("updates_per_s")
+        report[peer]["ours_over_it"] = 120.0 / other if other else None
+    table = peers.markdown(report)
+    assert "| ours, defaults (1 × 16 envs, compile=true) | 120.0 | – | |" in table
+    assert "| SBX (JAX) | 100.0 | 1.20× | ≥ 1.25× (not met) |" in table
+    assert "| Stable-Baselines3 | 50.0 | 2.40× | ≥ 2.0× (met) |" in table
+    assert "skipped: no folder" in table
+
+
+@pytest.mark.slow
+def test_ours_runs_with_the_defaults_and_says_its_shape():
+    row = peers.ours("Pendulum-v1", 1600)
+    assert row["updates_per_s"] > 0 and row["workers"] >= 1 and row["envs_per_worker"] == 16
+    assert row["compile"] is False  # 600 updates: too few to pay for a compilation
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SOTA / "sac.py").is_file(), reason="no copy of TorchRL's sota SAC script beside the repo")
+def test_the_sota_script_is_timed_from_two_runs():
+    row = peers.torchrl_sota(str(SOTA), "Pendulum-v1", 1000)
+    assert row.get("updates_per_s", 0) > 0, row
+    assert sorted(row["runs"]) == ["2000", "3000"]
