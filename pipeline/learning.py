@@ -1,7 +1,8 @@
 """``offpolicy learning``: train a grid of (env, algo, seed) runs, then tabulate and plot them.
 
-The grid, the frames per env, the targets and the published references are in
-``configs/learning.yaml``. Each run is an ordinary ``offpolicy train`` job under
+The grid, the frames per env, the targets and the published references are in a grid file:
+``configs/learning.yaml`` by default, ``--grid mujoco-suite`` for the MuJoCo suite at 300k and
+1M frames (``configs/<name>.yaml``, or a path). Each run is an ordinary ``offpolicy train`` job under
 ``OUT/<env>/<algo>-seed<seed>``; a run whose summary.json says it finished is not trained
 again, and a run that was interrupted resumes from its checkpoint, so an interrupted benchmark
 continues where it stopped. Ctrl-C or SIGTERM stop the whole grid. Results: ``OUT/results.json``,
@@ -35,9 +36,11 @@ EVAL_CURVE = "eval_curve.json"
 
 def main(argv: list[str]) -> int:
     parser = Parser(prog="offpolicy learning", description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", default="", help="comma-separated; default: every env of configs/learning.yaml")
+    parser.add_argument("--grid", default="learning",
+                        help="the grid file: a name in configs/ (learning, mujoco-suite) or a path to a YAML file")
+    parser.add_argument("--envs", default="", help="comma-separated; default: every env of the grid file")
     parser.add_argument("--algos", default=",".join(BENCHMARKED))
-    parser.add_argument("--seeds", type=_seeds, default=None, help="comma-separated; default: the file's seeds")
+    parser.add_argument("--seeds", type=_seeds, default=None, help="comma-separated; default: the file's seeds (an env's own, if it has them)")
     parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
     parser.add_argument("--out", default="runs/learning")
     parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
@@ -45,15 +48,21 @@ def main(argv: list[str]) -> int:
                         "settings): their results side by side in OUT/compare.md and OUT/compare-<env>.png")
     parser.add_argument("overrides", nargs="*", help="key=value passed to every run")
     args = parser.parse_args(argv)
-    grid = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "learning.yaml"))
+    grid_path = Path(args.grid) if args.grid.endswith((".yaml", ".yml")) else CONFIG_DIR / f"{args.grid}.yaml"
+    try:
+        grid = OmegaConf.to_container(OmegaConf.load(grid_path))
+    except (OSError, OmegaConfBaseException) as err:
+        parser.error(f"--grid: {str(grid_path)!r} does not read ({type(err).__name__})")
     envs = args.envs.split(",") if args.envs else list(grid["envs"])
     unknown = [e for e in envs if e not in grid["envs"]]
     if unknown:
-        parser.error(f"--envs {unknown} not in configs/learning.yaml")
+        parser.error(f"--envs {unknown} not in {grid_path.name}")
     algos = args.algos.split(",")
     if set(algos) - set(BENCHMARKED):
         parser.error(f"--algos: unknown algo {sorted(set(algos) - set(BENCHMARKED))[0]!r}; accepted: {', '.join(BENCHMARKED)}")
-    seeds = args.seeds if args.seeds is not None else grid["seeds"]
+    def seeds_of(env: str) -> list[int]:
+        return args.seeds if args.seeds is not None else grid["envs"][env].get("seeds", grid["seeds"])
+
     out = Path(args.out)
     if args.compare:
         return compare([Path(f) for f in args.compare.split(",")], envs, out)
@@ -62,7 +71,8 @@ def main(argv: list[str]) -> int:
             for algo in algos:
                 spec = grid["envs"][env]
                 try:
-                    _config(env, algo, seeds[0], args.frames or spec["frames"], out, _overrides(spec, algo, args.overrides))
+                    _config(env, algo, seeds_of(env)[0], args.frames or spec["frames"], out,
+                            _overrides(spec, algo, args.overrides))
                 except ConfigError as err:
                     parser.error(f"{env}, algo={algo}: {err}")
     results = []
@@ -70,7 +80,7 @@ def main(argv: list[str]) -> int:
         spec = grid["envs"][env]
         frames = args.frames or spec["frames"]
         for algo in algos:
-            for seed in seeds:
+            for seed in seeds_of(env):
                 run_dir = out / env / f"{algo}-seed{seed}"
                 overrides = _overrides(spec, algo, args.overrides)
                 if not args.report_only:
@@ -117,12 +127,15 @@ def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, override
     return compose([
         f"algo={algo}", f"env={env}", f"seed={seed}", f"total_frames={frames}",
         f"eval_every={max(1, frames // 10)}", "eval_episodes=10", f"run_dir={run_dir}",
-        f"checkpoint_every={max(1, frames // 5)}", "logger.progress=false", *overrides,
+        f"checkpoint_every={max(1, min(frames // 5, CHECKPOINT_EVERY))}", "logger.progress=false", *overrides,
     ])
 
 
 #: Fields that do not change what a run learns: where it lives, how it reports, how it is scheduled.
-_NOT_SETUP = ("run_dir", "resume", "device", "logger", "ray", "threads", "collector.nice")
+_NOT_SETUP = ("run_dir", "resume", "device", "logger", "ray", "threads", "collector.nice", "checkpoint_every")
+#: Frames between two checkpoints at most: a run of hours stopped without its signal checkpoint
+#: (a killed machine) loses at most this much.
+CHECKPOINT_EVERY = 25_000
 
 
 def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
@@ -178,7 +191,7 @@ def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None)
     return {
         "env": env, "algo": algo, "seed": seed, "frames": summary["frames"], "target": target,
         "final_return": summary["eval_return_mean"], "wall_time_s": summary["wall_time_s"],
-        "env_frames_per_s": summary["env_frames_per_s"], "curve": curve,
+        "env_frames_per_s": summary["env_frames_per_s"], "resumes": summary.get("resumes", 0), "curve": curve,
     }
 
 
@@ -205,8 +218,9 @@ def eval_curve(run_dir: Path) -> list[tuple[int, float]]:
 def markdown_table(results: list[dict], grid: dict) -> str:
     """One row per (env, algo): mean ± std over seeds of the final return, against the target."""
     rows = [
-        "| env | algo | frames | seeds | final return, mean ± std | per seed | target | met | wall time per run |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| env | algo | frames | seeds | final return, mean ± std | per seed | target | met | wall time per run "
+        "| frames/s | resumed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), BENCHMARKED.index(k[1])))
     for env, algo in keys:
@@ -217,9 +231,12 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         target = runs[0]["target"]
         met = "report" if target is None else ("yes" if mean >= target else "no")
         wall = statistics.fmean(r["wall_time_s"] for r in runs)
+        rate = statistics.fmean(r["frames"] / r["wall_time_s"] for r in runs)  # every session of each run
+        resumed = sum(1 for r in runs if r.get("resumes"))
         rows.append(
             f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
-            f"{', '.join(f'{f:.0f}' for f in finals)} | {'–' if target is None else target} | {met} | {wall / 60:.1f} min |"
+            f"{', '.join(f'{f:.0f}' for f in finals)} | {'–' if target is None else target} | {met} | {wall / 60:.1f} min "
+            f"| {rate:.0f} | {f'{resumed} of {len(runs)}' if resumed else 'no'} |"
         )
     envs = [(env, spec) for env, spec in grid["envs"].items() if any(r["env"] == env for r in results)]
     refs = [f"- {env}: {spec['references']}" for env, spec in envs]
@@ -319,9 +336,11 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         target = spec["targets"].get(algo)
         if target is not None:
             ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)
+    for (label, value), style in zip(spec.get("reference_lines", {}).items(), (":", "-.", (0, (5, 5)), (0, (1, 3)))):
+        ax.axhline(value, color="gray", linestyle=style, linewidth=1.0, label=f"{label}: {value:g}")
     ax.set_xlabel("environment frames")
     ax.set_ylabel("deterministic evaluation return")
-    ax.set_title(f"{results[0]['env']} (dashed: targets)")
+    ax.set_title(f"{results[0]['env']} (dashed: targets; gray: published references)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -21,6 +21,7 @@ class Progress:
     last_eval_frames: int = 0
     last_checkpoint_frames: int = 0
     last_log_frames: int = 0
+    resumes: int = 0  # sessions after the first: a learning result says that it was resumed
 
 
 class StatsMeter:

@@ -392,6 +392,7 @@ class TrainingRun:
             "policy_version": learner.version,
             "buffer_size": len(self.replay_buffer),
             "frames_lost_on_resume": self.lost_on_resume,
+            "resumes": progress.resumes,
             "worker_restarts": stats["worker_restarts"],
             "worker_failures": stats["worker_failures"],
             "dropped_non_finite": self.replay_buffer.dropped.value,
@@ -431,6 +432,7 @@ def _restore(checkpoint: Checkpoint, learner, replay_buffer, policy) -> Progress
     set_rng_state(state["rng"])
     learner.publish(policy)
     progress = Progress(**state["progress"])
+    progress.resumes += 1
     log.info("resumed from %s at %d frames, %d updates", checkpoint.path, progress.frames, learner.updates)
     return progress
 

@@ -52,6 +52,8 @@ def test_quick_bench_writes_every_part(tmp_path):
         ("learning --algos sac_v2", "'sac_v2'"),
         ("learning --seeds 0,one", "--seeds"),
         ("learning --envs NoSuchEnv-v0", "NoSuchEnv-v0"),
+        ("learning --grid no-such-grid", "--grid"),
+        ("learning --grid mujoco-suite --envs Pendulum-v1", "Pendulum-v1"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_culprit(args, culprit, capsys):

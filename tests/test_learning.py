@@ -56,6 +56,23 @@ def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path,
     assert main(argv) == 0
     resumed = json.loads(summary_path.read_text())
     assert resumed["exit_code"] == 0 and resumed["frames"] == 1000 == resumed["buffer_size"]
+    assert resumed["resumes"] == 1
+    assert (out / "table.md").read_text().splitlines()[2].endswith("| 1 of 1 |"), "the table says a run was resumed"
+
+
+def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, monkeypatch):
+    import pipeline.train
+
+    seen = []
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append(
+        (cfg.env, cfg.seed, cfg.total_frames, cfg.init_random_frames, cfg.checkpoint_every)) or {"exit_code": 0})
+    assert main(["learning", "--grid", "mujoco-suite", "--algos", "sac", "--out", str(tmp_path)]) == 0
+    assert seen == [
+        ("Hopper-v5", 0, 300_000, 10_000, 25_000), ("Hopper-v5", 1, 300_000, 10_000, 25_000),
+        ("Walker2d-v5", 0, 300_000, 10_000, 25_000), ("Walker2d-v5", 1, 300_000, 10_000, 25_000),
+        ("Ant-v5", 0, 300_000, 10_000, 25_000), ("Ant-v5", 1, 300_000, 10_000, 25_000),
+        ("HalfCheetah-v5", 0, 1_000_000, 10_000, 25_000),
+    ]
 
 
 def test_seeds_evaluated_at_different_frames_share_one_curve():

@@ -1,0 +1,37 @@
+# `offpolicy learning --grid mujoco-suite`: SAC on the MuJoCo suite at the budgets it is known by,
+# against the published tables. Same layout as learning.yaml; an env's `seeds` replace the file's.
+# Targets: the best reference at equal frames. `reference_lines` are drawn on the curves (gray).
+# The references ran older env versions (v1 for the TD3 paper, v2-v4 for the others): v5 changed
+# the models' physics details, and Ant's contact forces left the observation after v3, so a row
+# compares across versions, as each row's `references` says.
+seeds: [0, 1]
+envs:
+  Hopper-v5:
+    frames: 300000
+    targets: {sac: 3388}
+    references: "at 300k: Tianshou SAC 3,388 (Hopper-v3); TD3 paper 2,410 (TD3, Hopper-v1)"
+    reference_lines: {"Tianshou SAC (v3)": 3388, "TD3 paper, TD3 (v1)": 2410}
+    overrides:
+      - init_random_frames=10000  # both papers' MuJoCo setup: 1e4 uniform warm-up frames
+  Walker2d-v5:
+    frames: 300000
+    targets: {sac: 3387}
+    references: "at 300k: Tianshou SAC 3,387 (Walker2d-v3); TD3 paper 3,335 (TD3, Walker2d-v1)"
+    reference_lines: {"Tianshou SAC (v3)": 3387, "TD3 paper, TD3 (v1)": 3335}
+    overrides:
+      - init_random_frames=10000
+  Ant-v5:
+    frames: 300000
+    targets: {sac: 3561}
+    references: "at 300k: Tianshou SAC 3,561 (Ant-v3); TD3 paper 1,953 (TD3, Ant-v1); Ant-v5 observes no contact forces"
+    reference_lines: {"Tianshou SAC (v3)": 3561, "TD3 paper, TD3 (v1)": 1953}
+    overrides:
+      - init_random_frames=10000
+  HalfCheetah-v5:
+    frames: 1000000
+    seeds: [0]
+    targets: {sac: 12122}
+    references: "at 1M: Tianshou SAC 12,122 (v3); SAC v2 paper ~11,250 (v2); CleanRL SAC 9,635 (v4)"
+    reference_lines: {"Tianshou SAC (v3)": 12122, "SAC v2 paper (v2)": 11250, "CleanRL SAC (v4)": 9635}
+    overrides:
+      - init_random_frames=10000
