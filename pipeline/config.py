@@ -14,7 +14,6 @@ import dataclasses
 import functools
 import importlib
 import importlib.util
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -26,8 +25,6 @@ from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
 from pipeline.algos import ALGORITHMS, ALGOS
 from pipeline.machine import choose_defaults
-
-log = logging.getLogger("offpolicy")
 
 #: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
 CONFIG_DIR = next(
@@ -183,7 +180,8 @@ def _store() -> None:
 
 def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     """The defaults and configs/config.yaml's choices (or a run's saved config.yaml), then
-    overrides; validated."""
+    overrides, then the machine's choices for what is left at 0 or null; validated. The
+    returned config's ``machine_choice`` says what the machine chose (empty: nothing)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.errors import HydraException
@@ -202,7 +200,8 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             cfg = OmegaConf.merge(schema, OmegaConf.load(base))
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(_plain(overrides)))
         config: TrainConfig = OmegaConf.to_object(cfg)
-        chosen = choose_defaults(config, _on_cuda(config.device))
+        # not a field: said by train() at start-up, after the checks, not saved with the config
+        config.machine_choice = choose_defaults(config, _on_cuda(config.device))
     except HydraException as err:
         if isinstance(err.__cause__, OmegaConfBaseException):  # a value the schema refuses
             raise ConfigError(_omegaconf_message(err.__cause__)) from None
@@ -210,8 +209,6 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     except OmegaConfBaseException as err:
         raise ConfigError(_omegaconf_message(err)) from None
     validate(config)
-    if chosen:
-        log.info(chosen)
     if base is not None:  # a resumed run's algo is the saved one
         _check_read(config.algo.name, overrides)
     return config

@@ -68,6 +68,8 @@ def train(cfg: TrainConfig) -> dict:
         ConfigError: a setting or run folder that cannot start, before any worker starts.
     """
     info = inspect_env(cfg.env)
+    if getattr(cfg, "machine_choice", ""):
+        log.info(cfg.machine_choice)
     if cfg.collector.backend != "ray":
         _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
     threads = torch.get_num_threads()

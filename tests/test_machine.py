@@ -32,19 +32,17 @@ def test_the_updates_counted_are_the_runs_own():
     assert compose(["total_frames=30000", "init_random_frames=15000", "device=cpu"]).compile is False
 
 
-def test_values_given_are_kept(caplog):
-    with caplog.at_level(logging.INFO, logger="offpolicy"):
-        cfg = compose(["collector.workers=3", "collector.envs_per_worker=2", "compile=false", "total_frames=500000"])
+def test_values_given_are_kept():
+    cfg = compose(["collector.workers=3", "collector.envs_per_worker=2", "compile=false", "total_frames=500000"])
     assert (cfg.collector.workers, cfg.collector.envs_per_worker, cfg.compile) == (3, 2, False)
-    assert not [r for r in caplog.records if "chosen for" in r.getMessage()]
+    assert cfg.machine_choice == ""
 
 
-def test_the_choices_are_said_in_one_line(monkeypatch, caplog):
+def test_the_choices_are_said_in_one_line(monkeypatch):
     monkeypatch.setattr(machine, "cores", lambda: 2)
-    with caplog.at_level(logging.INFO, logger="offpolicy"):
-        compose(["collector.workers=2", "total_frames=50000", "device=cpu"])
-    lines = [r.getMessage() for r in caplog.records if "chosen for" in r.getMessage()]
-    assert lines == ["chosen for 2 cores: collector.envs_per_worker=16 compile=true (each can be set on the command line)"]
+    cfg = compose(["collector.workers=2", "total_frames=50000", "device=cpu"])
+    assert cfg.machine_choice == (
+        "chosen for 2 cores: collector.envs_per_worker=16 compile=true (each can be set on the command line)")
 
 
 @pytest.mark.parametrize("override, field", [
@@ -57,10 +55,13 @@ def test_bad_values_still_name_their_field(override, field):
         compose([override])
 
 
-def test_the_default_shape_trains_and_the_run_folder_keeps_the_choices(tmp_path):
-    """The choices are written to config.yaml, so a resume on another machine keeps the shape."""
-    summary = run(tmp_path, "collector.workers=0", "collector.envs_per_worker=0", "collector.frames_per_batch=256",
-                  "compile=null", "total_frames=1600")
+def test_the_default_shape_trains_and_the_run_folder_keeps_the_choices(tmp_path, caplog):
+    """The choices are said at start-up and written to config.yaml, so that a resume on another
+    machine keeps the shape."""
+    with caplog.at_level(logging.INFO, logger="offpolicy"):
+        summary = run(tmp_path, "collector.workers=0", "collector.envs_per_worker=0", "collector.frames_per_batch=256",
+                      "compile=null", "total_frames=1600")
+    assert len([r for r in caplog.records if r.getMessage().startswith("chosen for")]) == 1
     assert summary["exit_code"] == 0 and summary["updates"] >= 1000
     saved = OmegaConf.load(tmp_path / "run" / "config.yaml")
     assert (saved.collector.workers, saved.collector.envs_per_worker, saved.compile) == (
