@@ -117,7 +117,7 @@ def bench_learners(
                 learner.update(batch)
             runs[algo, impl, compiled, b] = (learner, batch, [])
     # One unmeasured round in the measured order: compiled losses that share TorchRL's forward
-    # wrapper still recompiled once there after their own warm-up (1-11 updates/s in that round).
+    # wrapper still recompiled once there after their own warm-up, and that round ran far slower.
     for learner, batch, _ in runs.values():
         for _ in range(updates_per_round):
             learner.update(batch)
@@ -690,8 +690,8 @@ def _end_to_end_part(args, results: list[LearnerResult], e2e_frames: int, report
         workers, envs = BATCHED_SHAPE
         setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs, "compile": False}
         setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
-    # Stable-Baselines3 right before the runs and after each round of them (full runs only,
-    # 30-45 s each here): their mean brackets the runs, as the learner alone does each run.
+    # Stable-Baselines3 right before the runs and after each round of them (full runs only):
+    # their mean brackets the runs, as the learner alone does each run.
     sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
     rounds: dict[str, list[dict]] = {name: [] for name in setups}
     for _ in range(args.repeats):  # interleaved: a drift of the machine's speed hits every set-up
