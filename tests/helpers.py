@@ -101,3 +101,20 @@ def workers_of(proc: subprocess.Popen) -> list[psutil.Process]:
 
 def shm_entries() -> set[str]:
     return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+
+
+def leaked_shm(before: set[str]) -> set[str]:
+    """Entries of /dev/shm made since ``before`` that no live process maps: another job's
+    semaphores (a learning run beside the tests) are mapped by its processes while they live;
+    a leaked one is mapped by none."""
+    new = shm_entries() - before
+    if not new:
+        return new
+    mapped = set()
+    for maps in Path("/proc").glob("[0-9]*/maps"):
+        try:
+            text = maps.read_text()
+        except OSError:  # the process ended, or is not ours to read
+            continue
+        mapped.update(name for name in new if f"/dev/shm/{name}" in text)
+    return new - mapped

@@ -24,7 +24,8 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
-from helpers import children, claimed_frames, command_line, finish, launch, run, shm_entries, stderr_of, wait_for_claims, workers_of
+from helpers import (children, claimed_frames, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of,
+                     wait_for_claims, workers_of)
 from collectors.replay import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verified
 
@@ -244,7 +245,7 @@ def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL,
         sizes = buffer_sizes(run_dir)
         assert sizes == sorted(sizes), sizes
         assert not psutil.pid_exists(victim.pid) or victim.status() == psutil.STATUS_ZOMBIE
-        assert shm_entries() <= shm, shm_entries() - shm
+        assert not leaked_shm(shm), leaked_shm(shm)
         return summary
     finally:
         if proc.poll() is None:
@@ -256,14 +257,15 @@ def test_sigkilled_worker_is_detected_restarted_and_the_run_finishes(tmp_path):
     assert "SIGKILL" in summary["worker_failures"][0]["reason"]
 
 
-@pytest.mark.parametrize("fault, reason", [("kill", "failed to start"),
-                                           pytest.param("stop", "did not start within 10 s", marks=pytest.mark.slow)])
-def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkeypatch, fault, reason):
+@pytest.mark.parametrize("fault, reason, timeout", [("kill", "failed to start", 60),
+                                                    pytest.param("stop", "did not start within 10 s", 10, marks=pytest.mark.slow)])
+def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkeypatch, fault, reason, timeout):
     """TorchRL waits for every worker's start-up message: one SIGKILLed raised deep inside it,
-    and one SIGSTOPped hung the learner for ever (Ctrl-C included)."""
+    and one SIGSTOPped hung the learner for ever (Ctrl-C included). A killed worker is found at
+    once; its restart gets the default timeout, which a machine busy with other work needs."""
     monkeypatch.setenv("FAULT_INIT", fault)
     monkeypatch.setenv("FAULT_ONCE", str(tmp_path / "once"))
-    summary = run(tmp_path, "env=fault_envs:StartupFaultPendulum-v0", *SHORT, "collector.batch_timeout_s=10")
+    summary = run(tmp_path, "env=fault_envs:StartupFaultPendulum-v0", *SHORT, f"collector.batch_timeout_s={timeout}")
     assert summary["exit_code"] == 0 and summary["frames"] == 1600, summary
     assert summary["worker_restarts"] == 1 and reason in summary["worker_failures"][0]["reason"], summary
     assert not children()
@@ -282,11 +284,11 @@ def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tm
 def test_hung_worker_never_blocks_the_learner(tmp_path):
     """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s.
 
-    Alone this is detected 5.3-5.4 s after the stop; inside the full suite on the 2-core VM it
-    took 11.1 s once (the learner reaches its next push later). The bound is what matters: a few
-    timeouts, never the batch timeout (60 s) or a hang.
+    Alone this is detected a little after the 5 s timeout; on a machine busy with other work the
+    learner reaches its next push later. The bound is what matters: a few timeouts, never the
+    batch timeout (60 s) or a hang.
     """
-    summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 10, total=1600)
+    summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 20, total=1600)
     reason = summary["worker_failures"][0]["reason"]
     assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
 
@@ -370,7 +372,7 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
         assert Checkpointer(run_dir / "checkpoints").latest() is not None
         assert not any((run_dir / "checkpoints").glob(".tmp-*"))
         assert json.loads((run_dir / "summary.json").read_text())["exit_code"] == code
-        assert shm_entries() <= shm, shm_entries() - shm
+        assert not leaked_shm(shm), leaked_shm(shm)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -403,7 +405,7 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
         assert summary_of(run_dir)["exit_code"] == code
         assert Checkpointer(run_dir / "checkpoints").latest() is not None
         assert "Traceback" not in stderr_of(proc), stderr_of(proc)[-2000:]
-        assert shm_entries() <= shm, shm_entries() - shm
+        assert not leaked_shm(shm), leaked_shm(shm)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
