@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-import os
 import random
 import shutil
 import time
@@ -49,6 +48,7 @@ from pipeline.learner import check_writes_priority, policy_lag
 from pipeline.run_folder import check_buffer_fits, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
+from pipeline.machine import cores as machine_cores
 from pipeline.threads import ThreadTuner
 
 log = logging.getLogger("offpolicy")
@@ -87,7 +87,7 @@ def train(cfg: TrainConfig) -> dict:
 def _check_startup(workers: int, timeout: float) -> None:
     """Workers that could not all start within ``timeout`` would only time out and restart:
     refused before any starts."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = machine_cores()
     needed = startup_estimate_s(workers, cores)
     if needed > timeout:
         raise ConfigError(
