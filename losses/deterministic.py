@@ -19,7 +19,21 @@ from losses.common import FastPath, stats, torchrl_out_keys
 
 
 class DeterministicPath(FastPath):
-    """The terms of a deterministic actor μ_θ and its critics, on the matmul path."""
+    """The terms of a deterministic actor μ_θ and its critics, on the matmul path.
+
+    ``td_error`` is |Q(s, a) − y|, the largest over the critics: the priority of prioritized
+    replay (Schaul et al. 2016) and what SACLoss writes. TorchRL's TD3Loss and DDPGLoss write its
+    square, which at alpha 0.6 weighs |δ| by 1.2; a DDPG run on Pendulum-v1 collapsed twice
+    under it (``docs/learning.md``).
+    """
+
+    def abs_td_error(self, batch: TensorDictBase, out: TensorDictBase | None = None) -> None:
+        """Turn the squared TD errors TorchRL's own forward wrote into |δ|."""
+        key = self.tensor_keys.priority
+        td_error = batch.get(key).sqrt()  # new tensors: TorchRL's output may share the batch's
+        batch.set(key, td_error)
+        if out is not None and "td_error" in out.keys():
+            out.set("td_error", td_error)
 
     def policy_action(self, td: TensorDictBase, params: TensorDictBase | None = None) -> Tensor:
         """μ(s) under ``params`` (default: the online actor)."""
@@ -143,7 +157,7 @@ class TD3Loss(DeterministicPath, TorchRLTD3Loss):
         if self.takes_fast_path(tensordict):
             terms = self.deterministic_terms(tensordict, actor_step, smoothing=True)
             q, q_target = terms["q"].detach(), terms["q_target"]
-            tensordict.set(self.tensor_keys.priority, (q - q_target).pow(2).max(0).values)
+            tensordict.set(self.tensor_keys.priority, (q - q_target).abs().max(0).values)
             out = TensorDict(
                 loss_qvalue=self.reduce(terms["critic_loss"], tensordict),
                 next_state_value=terms["q_next"],
@@ -155,9 +169,11 @@ class TD3Loss(DeterministicPath, TorchRLTD3Loss):
                 out["state_action_value_actor"] = terms["q_pi"].detach()
             return out.update(stats(q_value=q.mean(), q_target=q_target.mean()))
         if actor_step:
-            return super().forward(tensordict)
+            out = super().forward(tensordict)
+            self.abs_td_error(tensordict)
+            return out
         loss_qvalue, metadata = self.value_loss(tensordict)
-        tensordict.set(self.tensor_keys.priority, metadata.pop("td_error").detach().max(0)[0])
+        tensordict.set(self.tensor_keys.priority, metadata.pop("td_error").detach().max(0)[0].sqrt())
         return TensorDict(loss_qvalue=loss_qvalue, **metadata)
 
 
@@ -220,10 +236,12 @@ class DDPGLoss(DeterministicPath, TorchRLDDPGLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         self.check_batch(tensordict)
         if not self.takes_fast_path(tensordict):
-            return super().forward(tensordict)
+            out = super().forward(tensordict)
+            self.abs_td_error(tensordict, out)
+            return out
         terms = self.deterministic_terms(tensordict, actor_step=True, smoothing=False)
         q, q_target = terms["q"][0].detach(), terms["q_target"]
-        td_error = (q - q_target).pow(2)
+        td_error = (q - q_target).abs()
         if tensordict.device is not None:
             td_error = td_error.to(tensordict.device)
         tensordict.set(self.tensor_keys.priority, td_error, inplace=True)

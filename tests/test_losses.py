@@ -238,6 +238,11 @@ def _grads(loss, out) -> dict[tuple[str, str], torch.Tensor]:
     return grads
 
 
+def _td_error(loss, td_error: torch.Tensor) -> torch.Tensor:
+    """TorchRL's td_error as ours reads: |δ| for every loss, where TorchRL's TD3 and DDPG write δ²."""
+    return td_error.sqrt() if isinstance(loss, (trl.TD3Loss, trl.DDPGLoss)) else td_error
+
+
 def _assert_same_steps(ours, theirs, batch) -> None:
     """Two calls (the first checks the batch), each seeded alike: equal terms, diagnostics,
     gradients and written td_error."""
@@ -250,9 +255,10 @@ def _assert_same_steps(ours, theirs, batch) -> None:
         expected = theirs(ref)
         assert {k for k in expected.keys() if k.startswith("loss_")} == {k for k in out.keys() if k.startswith("loss_")}
         for key in expected.keys():
-            torch.testing.assert_close(out[key], expected[key], rtol=1e-5, atol=1e-5, msg=key)
+            want = _td_error(theirs, expected[key]) if key == "td_error" else expected[key]
+            torch.testing.assert_close(out[key], want, rtol=1e-5, atol=1e-5, msg=key)
         priority = theirs.tensor_keys.priority
-        torch.testing.assert_close(mine[priority], ref[priority], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(mine[priority], _td_error(theirs, ref[priority]), rtol=1e-5, atol=1e-5)
         grads, ref_grads = _grads(ours, out), _grads(theirs, expected)
         assert grads.keys() == ref_grads.keys()
         for key, g in grads.items():
@@ -329,6 +335,25 @@ def test_which_settings_take_the_matmul_path(kind, change, fast):
     total.backward()
     assert all(torch.isfinite(v).all() for k, v in out.items() if k.startswith("loss_"))
     assert ("q_value" in out.keys()) == fast  # the matmul path's diagnostics
+
+
+@pytest.mark.parametrize("kind", ["td3", "ddpg"])
+@pytest.mark.parametrize("critic", [None, _layer_norm_q], ids=["matmul path", "TorchRL's path"])
+def test_deterministic_losses_write_the_absolute_td_error_as_priority(kind, critic):
+    """Prioritized replay's priority is |δ| (Schaul et al. 2016), as for SAC, on either path;
+    TorchRL's TD3Loss and DDPGLoss write δ²."""
+    torch.manual_seed(5)
+    spec = box()
+    actor, q = _nets(kind, spec, critic=critic)
+    extra = {"action_spec": spec, "policy_delay": 2} if kind == "td3" else {}
+    loss = with_updater(LOSSES[kind](actor, q, **extra))
+    for _ in range(2):  # TD3: a critic-only call, then one with the actor term
+        batch = make_batch(32, spec=spec)
+        out = loss(batch)
+        delta = (out["pred_value"] - out["target_value"]).abs()
+        torch.testing.assert_close(batch["td_error"], delta.max(0).values if delta.dim() == 2 else delta)
+        if "td_error" in out.keys():
+            torch.testing.assert_close(out["td_error"], batch["td_error"])
 
 
 def test_sac_v1_as_published_trains_every_critic_on_the_whole_batch():
