@@ -1022,18 +1022,22 @@ def test_learner_target_updates_act_on_the_restored_weights():
 @pytest.mark.parametrize("kind", ["sac", "td3"])
 def test_compiled_learner_takes_the_eager_steps(kind):
     """``compile=true`` trains the same: the compiled ReLU (an op Inductor calls, not generates)
-    has ReLU's gradient, and the compiled loss draws its noise from the eager generator."""
+    has ReLU's gradient, the compiled loss draws its noise from the eager generator, and it
+    writes the same td_error into the batch, for prioritized replay."""
     from pipeline.learner import Learner
 
     torch._dynamo.reset()
-    batch = make_batch(32)
-    runs = []
+    batch = make_batch(32).to("cpu")  # the learner's device, as the sampled batches are
+    batch["priority_weight"] = 0.5 + torch.rand(32)
+    runs, td_errors = [], []
     for compile in (False, True):
         learner = Learner(_build(kind), lr=1e-2, tau=0.5, device=torch.device("cpu"), compile=compile)
         torch.manual_seed(60)
         for _ in range(3):
             learner.update(batch)
         runs.append(learner.loss.state_dict())
+        td_errors.append(batch["td_error"].clone())
+    torch.testing.assert_close(td_errors[1], td_errors[0], rtol=1e-4, atol=1e-5)
     eager, compiled = runs
     assert eager.keys() == compiled.keys()
     for key in eager:
