@@ -217,6 +217,7 @@ class CollectionResult:
     cpu_efficiency: float
     concurrent_simulator_steps_per_s: float
     efficiency_vs_concurrent: float
+    frames_per_batch: int
 
 
 def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
@@ -237,9 +238,12 @@ def _cpu_seconds(pids: list[int]) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float) -> CollectionResult:
+def bench_collection(
+    env_id: str, workers: int, envs_per_worker: int, sync: bool, seconds: float, frames_per_batch: int | None = None
+) -> CollectionResult:
     """Frames/s the workers write into the shared buffer with SAC's exploration policy, the
-    learner idle and the rate limiter open.
+    learner idle and the rate limiter open; batches of ``frames_per_batch`` frames a worker
+    (default: 200 steps of its envs).
 
     Against the simulator limit measured just before and just after (their mean), by wall
     clock and by CPU time. On a virtual machine the hypervisor may take part of each core when
@@ -256,7 +260,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     cfg = compose([f"env={env_id}", "device=cpu"])
     info = inspect_env(env_id)
     policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
-    fpb = 200 * envs_per_worker
+    fpb = frames_per_batch or 200 * envs_per_worker
     before = simulate(env_id, seconds / 3)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -286,7 +290,7 @@ def bench_collection(env_id: str, workers: int, envs_per_worker: int, sync: bool
     rate, per_cpu = frames / wall, frames / cpu if cpu else float("nan")
     return CollectionResult(env_id, workers, envs_per_worker, sync, rate, rate / (simulator * workers), simulator,
                             cpu / (wall * workers), per_cpu, simulator_cpu, per_cpu / simulator_cpu,
-                            together, rate / together)
+                            together, rate / together, fpb)
 
 
 #: A CPU-bound process that never sleeps: a second experiment or a notebook on the same machine.
@@ -568,13 +572,13 @@ def collection_markdown(simulator: float, results: list[CollectionResult]) -> st
     rows = [
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
         "",
-        "| workers | envs/worker | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers "
+        "| workers | envs/worker | frames/batch | sync | frames/s | simulator steps/s (around it) | efficiency vs simulator × workers "
         "| simulators at once, steps/s | efficiency vs them "
         "| CPU the workers got | frames per worker CPU s | simulator steps per CPU s | efficiency per CPU s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rows += [
-        f"| {r.workers} | {r.envs_per_worker} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} "
+        f"| {r.workers} | {r.envs_per_worker} | {r.frames_per_batch} | {r.sync} | {r.frames_per_s:.0f} | {r.simulator_steps_per_s:.0f} "
         f"| {100 * r.efficiency:.0f}% | {r.concurrent_simulator_steps_per_s:.0f} | {100 * r.efficiency_vs_concurrent:.0f}% "
         f"| {100 * r.worker_cpu_share:.0f}% | {r.frames_per_cpu_s:.0f} "
         f"| {r.simulator_steps_per_cpu_s:.0f} | {100 * r.cpu_efficiency:.0f}% |"
@@ -632,13 +636,15 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
     if "collection" in parts:
         from pipeline.config import compose
 
-        default = compose([f"env={args.env}"]).collector  # the shape this machine's defaults choose
-        grid = [(default.workers, default.envs_per_worker, default.sync), (1, 1, False), (1, 64, False), (2, 32, False)]
+        default = compose([f"env={args.env}"]).collector  # the shape and batches this machine's defaults choose
+        grid = [(default.workers, default.envs_per_worker, default.sync, default.frames_per_batch),
+                (1, 1, False, None), (1, 64, False, None), (2, 32, False, None)]
         if not args.quick:
-            grid += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
-                     (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
-        for workers, envs, sync in dict.fromkeys(grid):
-            collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0))
+            grid += [(workers, envs, sync, None) for workers, envs, sync in (
+                (2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
+                (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False))]
+        for workers, envs, sync, fpb in dict.fromkeys(grid):
+            collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0, fpb))
         report["collection"] = [asdict(r) for r in collection]
     sections.append(collection_markdown(simulator, collection))
     return collection

@@ -19,12 +19,14 @@ def test_quick_bench_writes_every_part(tmp_path):
     report = json.loads((tmp_path / "bench.json").read_text())
     assert report["simulator_steps_per_s"] > 1000
     assert {(r["workers"], r["envs_per_worker"], r["sync"]) for r in report["collection"]} >= {(1, 1, False), (2, 32, False)}
+    default = compose([]).collector  # the machine's choice (pipeline/machine.py), in its own batches
+    shapes = {(r["workers"], r["envs_per_worker"], r["frames_per_batch"]) for r in report["collection"]}
+    assert (default.workers, default.envs_per_worker, default.frames_per_batch) in shapes
     assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 and 0 < r["cpu_efficiency"] for r in report["collection"])
     assert all(r["concurrent_simulator_steps_per_s"] > 1000 and r["efficiency_vs_concurrent"] > 0 for r in report["collection"])
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
-    default = compose([]).collector  # the machine's choice (pipeline/machine.py)
     assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"], e2e["frames"]) == (
         default.workers, default.envs_per_worker, default.frames_per_batch, 1200)
     assert e2e["compiled"] is False  # 944 updates: too few to pay for a compilation
