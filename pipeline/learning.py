@@ -289,13 +289,21 @@ def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
                 (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({len(curves)} seeds)")
                 ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.15)
         ax.set_title(f"{env}, {algo}")
-        ax.set_xlabel("environment frames")
+        _frames_axis(ax)
         ax.legend(fontsize=8)
     axes[0][0].set_ylabel("deterministic evaluation return")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _frames_axis(ax) -> None:
+    """Frames as 5k or 1.5M: written out, the ticks of a panel ran into each other."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else f"{x / 1e3:g}k" if x else "0"))
+    ax.set_xlabel("environment frames")
 
 
 def _pyplot():
@@ -338,7 +346,7 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
             ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)
     for (label, value), style in zip(spec.get("reference_lines", {}).items(), (":", "-.", (0, (5, 5)), (0, (1, 3)))):
         ax.axhline(value, color="gray", linestyle=style, linewidth=1.0, label=f"{label}: {value:g}")
-    ax.set_xlabel("environment frames")
+    _frames_axis(ax)
     ax.set_ylabel("deterministic evaluation return")
     ax.set_title(f"{results[0]['env']} (dashed: targets; gray: published references)")
     ax.legend()

@@ -53,7 +53,7 @@ eval_every: 2000
 eval_episodes: 10
 checkpoint_every: 4000
 run_dir: /work/main/runs/learning-prioritized/Pendulum-v1/td3-seed0
-resume: ''
+resume: /work/main/runs/learning-prioritized/Pendulum-v1/td3-seed0
 loss: ''
 loss_kwargs: {}
 device: auto
