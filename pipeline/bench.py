@@ -637,12 +637,12 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
         from pipeline.config import compose
 
         default = compose([f"env={args.env}"]).collector  # the shape and batches this machine's defaults choose
-        grid = [(default.workers, default.envs_per_worker, default.sync, default.frames_per_batch),
-                (1, 1, False, None), (1, 64, False, None), (2, 32, False, None)]
+        shapes = [(1, 1, False), (1, 64, False), (2, 32, False)]
         if not args.quick:
-            grid += [(workers, envs, sync, None) for workers, envs, sync in (
-                (2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
-                (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False))]
+            shapes += [(2, 1, False), (2, 1, True), (1, 8, False), (2, 8, False), (2, 8, True), (1, 32, False), (2, 64, False),
+                       (1, 128, False), (1, 256, False), (2, 128, False), (2, 256, False)]
+        grid = [(default.workers, default.envs_per_worker, default.sync, default.frames_per_batch)]
+        grid += [(workers, envs, sync, None) for workers, envs, sync in shapes]  # None: 200 steps a batch
         for workers, envs, sync, fpb in dict.fromkeys(grid):
             collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0, fpb))
         report["collection"] = [asdict(r) for r in collection]

@@ -45,10 +45,10 @@ from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, rest
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import check_writes_priority, policy_lag
+from pipeline.machine import cores as machine_cores
 from pipeline.run_folder import check_buffer_fits, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
-from pipeline.machine import cores as machine_cores
 from pipeline.threads import ThreadTuner
 
 log = logging.getLogger("offpolicy")
