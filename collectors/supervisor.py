@@ -201,9 +201,10 @@ class BoundedWeightSync(SharedMemWeightSyncScheme):
             worker_ids = list(self._ack_queues)
         elif isinstance(worker_ids, int):
             worker_ids = [worker_ids]
-        deadline = time.monotonic() + self.timeout
+        timeout = self.timeout if timeout is None else min(timeout, self.timeout)
+        deadline = time.monotonic() + timeout
         for worker in worker_ids:
             try:
                 self._ack_queues[worker].get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
-                raise WorkerFailure(worker, f"did not acknowledge a weight push within {self.timeout:g} s") from None
+                raise WorkerFailure(worker, f"did not acknowledge a weight push within {timeout:g} s") from None

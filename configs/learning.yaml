@@ -30,5 +30,5 @@ envs:
       - init_random_frames=10000  # both papers' MuJoCo setup: 1e4 uniform warm-up frames
     algo_overrides:
       # The TD3 paper's learning rate, as on InvertedPendulum. With the recommended 3e-4, TD3 ended at
-      # 4663 ± 584 (4830, 5280, 3879); with 1e-3 at 5663 ± 855 (4688, 5529, 6773), same seeds.
+      # 4663 ± 584 (4830, 5280, 3879); with 1e-3 at 5663 ± 856 (4688, 5529, 6773), same seeds.
       td3: [algo.lr=1e-3]

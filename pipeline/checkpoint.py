@@ -270,7 +270,24 @@ def _load_state_file(file: Path, path: Path) -> dict:
         raise CheckpointError(f"{STATE} does not load ({type(err).__name__})") from None
     if not isinstance(state, dict) or not {"learner", "progress", "rng"} <= set(state):
         raise CheckpointError(f"{STATE} lacks the learner, progress or rng state")
+    if not _rng_fits(state["rng"]):  # skipped like a damaged checkpoint, not a traceback midway
+        raise CheckpointError(f"{STATE}'s rng state is not of the form offpolicy writes")
     return state
+
+
+def _rng_fits(rng) -> bool:
+    """Whether each generator's saved state sets, tried on a fresh generator of its kind. The
+    learner's state and the counters are checked by what applies them (``Learner.load_state_dict``,
+    ``Progress.from_state``)."""
+    try:
+        torch.Generator().set_state(rng["torch"])
+        numpy = rng["numpy"]
+        np.random.RandomState().set_state((numpy["kind"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"],
+                                           numpy["has_gauss"], numpy["gauss"]))
+        random.Random().setstate(rng["python"])
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError):
+        return False
+    return True
 
 
 def _buffer_schema(path: Path, files: dict) -> dict:

@@ -1,4 +1,4 @@
-"""``offpolicy train [key=value ...]`` and ``offpolicy eval RUN_DIR``."""
+"""The ``offpolicy`` command: ``train``, ``eval``, ``bench`` and ``learning``."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from pipeline.arguments import Parser, positive_int
 from pipeline.config import ConfigError, compose, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
-       offpolicy eval RUN_DIR [--episodes N]   evaluate a run's latest checkpoint deterministically
-       offpolicy bench [--quick] [--json FILE]   learner updates/s, ours against TorchRL's losses
+       offpolicy eval RUN_DIR [--episodes N] [loss=.. env=..]   evaluate a run's latest checkpoint deterministically
+       offpolicy bench [--parts ..] [--quick] [--json FILE]   simulator, collection, learner and end-to-end speed
        offpolicy learning [--envs ..] [--algos ..] [--seeds ..]   the learning benchmark: grid, table, plots"""
 
 
@@ -98,11 +98,17 @@ def _eval(args: list[str]) -> int:
     parser = Parser(prog="offpolicy eval")
     parser.add_argument("run_dir")
     parser.add_argument("--episodes", type=positive_int, default=None, help="episodes to average (default: eval_episodes)")
+    parser.add_argument("imports", nargs="*", metavar="loss=MODULE:CLASS | env=MODULE:ID",
+                        help="the custom loss or env module the run's config names, vouched for: a run folder "
+                             "alone never makes eval import code")
     ns = parser.parse_args(args)
+    bad = [a for a in ns.imports if a.partition("=")[0] not in ("loss", "env") or not a.partition("=")[2]]
+    if bad:
+        parser.error(f"{bad[0]!r}: only loss=MODULE:CLASS and env=MODULE:ID are accepted after RUN_DIR")
     from pipeline.evaluate_run import evaluate_run
 
     try:
-        mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes)
+        mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes, tuple(ns.imports))
     except (ConfigError, FileNotFoundError) as err:
         return _fail(str(err))
     print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f} (checkpoint {checkpoint})")

@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import importlib
 import importlib.util
+import sysconfig
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -30,6 +31,8 @@ from pipeline.machine import choose_defaults
 CONFIG_DIR = next(
     d for d in (Path(__file__).resolve().parent / "configs", Path(__file__).resolve().parent.parent / "configs") if d.is_dir()
 )
+#: Where offpolicy's own packages are (a checkout, or site-packages).
+OWN_PACKAGES = Path(__file__).resolve().parent.parent
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 BACKENDS = ("process", "ray")
 
@@ -197,8 +200,9 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
                 cfg = hydra_compose("config", overrides=overrides)
             cfg = OmegaConf.merge(schema, cfg)
         else:
-            cfg = OmegaConf.merge(schema, OmegaConf.load(base))
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(_plain(overrides)))
+            saved = OmegaConf.merge(schema, OmegaConf.load(base))
+            _check_saved_imports(saved, base, overrides)
+            cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist(_plain(overrides)))
         config: TrainConfig = OmegaConf.to_object(cfg)
         # not a field: said by train() at start-up, after the checks, not saved with the config
         config.machine_choice = choose_defaults(config, _on_cuda(config.device))
@@ -222,6 +226,44 @@ def _check_read(algo: str, overrides: list[str]) -> None:
         if name != key and name not in ALGORITHMS[algo].reads and name in AlgoConfig.__dataclass_fields__:
             readers = ", ".join(a for a in ALGOS if name in ALGORITHMS[a].reads)
             raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={readers})")
+
+
+def saved_imports(saved) -> dict[str, str]:
+    """The code a run's config names, by field: a custom ``loss`` and an env registered by
+    ``module:Id`` are imported to be built."""
+    named = {"loss": saved.loss if saved.loss.partition(":")[0] else "",
+             "env": saved.env if saved.env.rpartition(":")[0] else ""}
+    return {key: value for key, value in named.items() if value}
+
+
+def _installed(module: str) -> bool:
+    """Whether ``module``'s top-level package is found (not run) where pip installs, or in the
+    standard library: not in the working directory, a run folder or another path entry."""
+    try:
+        spec = importlib.util.find_spec(module.partition(".")[0])
+    except (ImportError, ValueError):
+        return False
+    if spec is None:
+        return False
+    if spec.origin in ("built-in", "frozen"):
+        return True
+    places = [p for p in [spec.origin, *(spec.submodule_search_locations or [])] if p]
+    roots = [Path(sysconfig.get_path(name)).resolve() for name in ("purelib", "platlib", "stdlib", "platstdlib")]
+    roots += [OWN_PACKAGES / package for package in ("pipeline", "losses", "collectors")]  # offpolicy's own
+    return bool(places) and all(any(Path(p).resolve().is_relative_to(root) for root in roots) for p in places)
+
+
+def _check_saved_imports(saved, base: Path, overrides: list[str]) -> None:
+    """A run folder is data, never code: a module its config.yaml names that is not an installed
+    package (``torchrl.objectives`` is) is imported only where the command line names it too
+    (``resume=R loss=pkg.mod:Cls``), so that a crafted or downloaded folder cannot make ``eval``
+    or ``resume=`` run a module shipped beside it."""
+    given = {o.partition("=")[0].lstrip("+~") for o in overrides}
+    for key, value in saved_imports(saved).items():
+        module = value.partition(":")[0] if key == "loss" else value.rpartition(":")[0]
+        if key not in given and not _installed(module):
+            raise ConfigError(f"{key}: {str(base)!r} names {value!r}, whose module {module!r} is not an installed "
+                              f"package; give {key}={value} to import it")
 
 
 def _plain(overrides: list[str]) -> list[str]:

@@ -12,16 +12,18 @@ from pipeline.config import compose
 from pipeline.evaluation import evaluate
 
 
-def evaluate_run(run_dir: Path, episodes: int | None = None) -> tuple[float, float, int, Path]:
+def evaluate_run(run_dir: Path, episodes: int | None = None, imports: tuple[str, ...] = ()) -> tuple[float, float, int, Path]:
     """Mean and std of the return over ``episodes``, their count, and the checkpoint evaluated
-    (the newest that verifies; its buffer is not read)."""
+    (the newest that verifies; its buffer is not read). ``imports`` are the ``loss=`` and
+    ``env=`` the caller vouches for, where the run's config names a module to import."""
     saved = run_dir / "config.yaml"
     if not run_dir.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} does not exist")
     if not saved.exists():
         raise FileNotFoundError(f"eval: {str(run_dir)!r} has no config.yaml")
     # Eval acts on the CPU, wherever and however the run trained: no compilation, no CUDA graphs.
-    cfg = compose(["device=cpu", "compile=false", "cuda_graphs=false"], base=saved)
+    # The actor is built in this process: a run trained on Ray evaluates where Ray is absent.
+    cfg = compose(["device=cpu", "compile=false", "cuda_graphs=false", "collector.backend=process", *imports], base=saved)
     try:
         checkpoint = Checkpointer(run_dir / "checkpoints").load_latest(with_buffer=False)
     except (FileNotFoundError, UnsafeCheckpoint) as err:

@@ -200,6 +200,11 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        if not (isinstance(state, dict) and isinstance(state.get("loss"), dict) and isinstance(state.get("optimizer"), dict)
+                and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state["loss"].items())
+                and all(type(state.get(k)) is int for k in ("updates", "version"))
+                and isinstance(state.get("actor_term_seen"), bool)):
+            raise ConfigError("checkpoint: its learner state is not of the form offpolicy writes")
         # A buffer TorchRL's losses register at their first forward (REDQ's target entropy, a
         # None attribute until then) is registered first, so that the strict load finds it.
         own = self.loss.state_dict(keep_vars=True)

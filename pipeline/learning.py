@@ -24,10 +24,11 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from pipeline.algos import BENCHMARKED
 from pipeline.arguments import Parser
-from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose
+from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose, saved_imports
+from pipeline.signals import StopSignals
 
 log = logging.getLogger("offpolicy")
-INTERRUPTED = (130, 143)  # Ctrl-C, SIGTERM
+INTERRUPTED = frozenset(StopSignals.CODES.values())  # Ctrl-C, SIGTERM, SIGHUP
 
 
 #: Where a learning run keeps its evaluation curve, beside its tensorboard files.
@@ -103,12 +104,25 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def _summary(run_dir: Path) -> dict | None:
+    """The run's summary.json, or None where it is missing or damaged (the run then resumes,
+    and its next session writes a new one)."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return summary if isinstance(summary, dict) else None
+
+
+#: What a finished run's summary must hold for the grid's table (numbers, ``null`` for NaN).
+_RESULT_KEYS = ("exit_code", "frames", "eval_return_mean", "wall_time_s", "env_frames_per_s")
+
+
 def _finished(run_dir: Path, frames: int) -> bool:
-    path = run_dir / "summary.json"
-    if not path.exists():
+    summary = _summary(run_dir)
+    if summary is None or not all(k in summary and isinstance(summary[k], (int, float, type(None))) for k in _RESULT_KEYS):
         return False
-    summary = json.loads(path.read_text())
-    return summary["exit_code"] == 0 and summary["frames"] >= frames
+    return summary["exit_code"] == 0 and isinstance(summary["frames"], int) and summary["frames"] >= frames
 
 
 def _overrides(spec: dict, algo: str, extra: list[str]) -> list[str]:
@@ -178,7 +192,9 @@ def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
 
     if Checkpointer(run_dir / "checkpoints").latest() is not None:
         try:
-            cfg = compose([f"resume={run_dir}", f"total_frames={frames}"], base=run_dir / "config.yaml")
+            # the grid's own loss= or module:Id env, not the folder's, vouches for the code to import
+            vouched = [f"{key}={value}" for key, value in saved_imports(cfg).items()]
+            cfg = compose([f"resume={run_dir}", f"total_frames={frames}", *vouched], base=run_dir / "config.yaml")
         except ConfigError as err:
             raise SystemExit(f"offpolicy learning: error: {run_dir}: {err}") from None
     log.info("learning benchmark: %s %s seed %d, %d frames -> %s", cfg.env, cfg.algo.name, cfg.seed, frames, run_dir)
@@ -186,7 +202,7 @@ def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
 
 
 def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = _summary(run_dir)
     curve = eval_curve(run_dir)
     return {
         "env": env, "algo": algo, "seed": seed, "frames": summary["frames"], "target": target,

@@ -117,7 +117,7 @@ def _last_line(text: str) -> str:
     return lines[-1][:300] if lines else "no output"
 
 
-#: The ratios the speed issue asks of the defaults, by peer.
+#: The speed the defaults aim at, as ours ÷ the peer's updates/s.
 TARGETS = {"sbx": 1.25, "sb3": 2.0, "torchrl_sota": 3.0}
 NAMES = {"sbx": "SBX (JAX)", "sb3": "Stable-Baselines3", "torchrl_sota": "TorchRL sota-implementations/sac/sac.py"}
 

@@ -37,6 +37,24 @@ def claimed(run_dir: Path):
         yield
 
 
+#: What a run writes into its folder (``offpolicy learning`` adds its eval curve).
+RUN_FOLDER_ENTRIES = frozenset({".lock", "config.yaml", "tb", "checkpoints", "summary.json", "buffer", "faults",
+                                "insert_gate", "eval_curve.json"})
+
+
+def check_new_run(run_dir: Path, complete_checkpoint: bool) -> None:
+    """A new run starts in a new or empty folder, or over a run that never checkpointed: it
+    rewrites the folder's buffer and faults, so a run to continue, or anything that is not a
+    run's, stops it in one line."""
+    if complete_checkpoint:
+        raise ConfigError(f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
+                          "or give a new run_dir")
+    foreign = sorted(entry.name for entry in run_dir.iterdir() if entry.name not in RUN_FOLDER_ENTRIES)
+    if foreign:
+        raise ConfigError(f"run_dir: {str(run_dir)!r} holds {foreign[0]!r}, which is not a run's; give a new or empty "
+                          "folder")
+
+
 def check_buffer_fits(saved: dict | None, replay) -> None:
     """A resume keeps the buffer's layout: its capacity, the steps its transitions span, and
     whether it holds priorities."""

@@ -23,6 +23,15 @@ class Progress:
     last_log_frames: int = 0
     resumes: int = 0  # sessions after the first: a learning result says that it was resumed
 
+    @classmethod
+    def from_state(cls, saved) -> "Progress":
+        """The counters a checkpoint holds; ValueError unless each is a field of its own type."""
+        fields = cls.__dataclass_fields__
+        if not (isinstance(saved, dict) and set(saved) <= set(fields)
+                and all(type(v) is type(fields[k].default) for k, v in saved.items())):
+            raise ValueError("its counters are not of the form offpolicy writes")
+        return cls(**saved)
+
 
 class StatsMeter:
     """Means of each update's scalars since the last log; sums stay on the device until read."""

@@ -46,7 +46,7 @@ from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import check_writes_priority, policy_lag
 from pipeline.machine import cores as machine_cores
-from pipeline.run_folder import check_buffer_fits, claimed, default_run_dir, frames_lost, strict_json
+from pipeline.run_folder import check_buffer_fits, check_new_run, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
@@ -107,12 +107,11 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             raise ConfigError(f"resume: {err}") from None
         check_buffer_fits(resumed.buffer, cfg.replay)
     created = not run_dir.exists()
+    if resumed is None and not created:  # before the claim's lock file is written into it
+        check_new_run(run_dir, Checkpointer(run_dir / "checkpoints").complete())
     with claimed(run_dir):
-        if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
-            raise ConfigError(
-                f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
-                "or give a new run_dir"
-            )
+        if resumed is None:  # again, holding the claim: a run that checkpointed meanwhile
+            check_new_run(run_dir, Checkpointer(run_dir / "checkpoints").complete())
         try:
             summary = TrainingRun(cfg, info, run_dir, resumed).run()
         except ConfigError:  # a loss that cannot be built from these settings: no run to keep
@@ -138,7 +137,6 @@ class TrainingRun:
     """
 
     def __init__(self, cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint | None):
-        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
         _seed(cfg.seed)
         self.cfg, self.info, self.run_dir = cfg, info, run_dir
         self.learner = make_learner(cfg, make_loss(cfg, info))
@@ -160,6 +158,8 @@ class TrainingRun:
                 log.warning("the run is at %d frames, total_frames=%d: nothing left to collect (raise total_frames "
                             "to train on)", self.progress.frames, cfg.total_frames)
             self.lost_on_resume = frames_lost(run_dir / "insert_gate", self.progress.frames)
+        # Saved once the checkpoint is restored: a resume refused on a setting keeps the run's own.
+        OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
         self.limiter = RateLimiter(
             self.replay_buffer, run_dir / "insert_gate", ratio=cfg.utd_ratio,
             min_frames=max(cfg.init_random_frames, cfg.algo.batch_size), total_frames=cfg.total_frames,
@@ -429,11 +429,14 @@ class TrainingRun:
 
 def _restore(checkpoint: Checkpoint, learner, replay_buffer, policy) -> Progress:
     state = checkpoint.state
+    try:
+        progress = Progress.from_state(state["progress"])
+    except ValueError as err:
+        raise ConfigError(f"checkpoint {checkpoint.path}: {err}") from None
     learner.load_state_dict(state["learner"])
     restore_buffer(checkpoint, replay_buffer)  # no rows when the run stopped before its first batch
     set_rng_state(state["rng"])
     learner.publish(policy)
-    progress = Progress(**state["progress"])
     progress.resumes += 1
     log.info("resumed from %s at %d frames, %d updates", checkpoint.path, progress.frames, learner.updates)
     return progress

@@ -84,15 +84,32 @@ def test_seeds_evaluated_at_different_frames_share_one_curve():
     assert values[1].tolist() == pytest.approx([4.0, 4.0 + 4.0 * 50 / 150, 8.0])
 
 
-def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch):
+@pytest.mark.parametrize("code", [130, 143, 129])  # Ctrl-C, SIGTERM, SIGHUP
+def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch, code):
+    import pipeline.train
+
+    calls = []
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": code})
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "2000",
+            "--out", str(tmp_path / "learning")]
+    assert main(argv) == code
+    assert calls == [0], "a stopped run must not start the next"
+
+
+@pytest.mark.parametrize("summary", ['{"exit_code": 0, "fra', "[]", '{"exit_code": 0}',
+                                     '{"exit_code": 0, "frames": "2000", "eval_return_mean": 1, '
+                                     '"wall_time_s": 1, "env_frames_per_s": 1}'])
+def test_a_damaged_summary_is_a_run_to_train_again_not_a_crash(tmp_path, monkeypatch, summary):
     import pipeline.train
 
     calls = []
     monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": 130})
-    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "2000",
-            "--out", str(tmp_path / "learning")]
+    out = tmp_path / "learning"
+    (out / "Pendulum-v1" / "sac-seed0").mkdir(parents=True)
+    (out / "Pendulum-v1" / "sac-seed0" / "summary.json").write_text(summary)
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0", "--frames", "2000", "--out", str(out)]
     assert main(argv) == 130
-    assert calls == [0], "Ctrl-C in one run must not start the next"
+    assert calls == [0]
 
 
 def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not_reused(tmp_path, monkeypatch):
@@ -125,7 +142,7 @@ def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not
 
 @pytest.mark.slow
 def test_sac_reaches_the_pendulum_target_with_two_workers(tmp_path):
-    """The issue's target: > −200 at 20k frames (RL Zoo: −157), default hyperparameters."""
+    """The target: > −200 at 20k frames (RL Zoo: −157), default hyperparameters."""
     summary = run(tmp_path, "algo.width=256", "init_random_frames=1000", "total_frames=20000",
                   "eval_every=5000", "eval_episodes=10", "collector.workers=2")
     assert summary["eval_return_mean"] > -200, summary

@@ -202,8 +202,8 @@ class _CleanUpFailed:
 
 def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_path):
     """Worker 0, SIGSTOPped mid-write, holds the buffer's write lock; worker 1's extend gives up
-    after collector.timeout_s and exits. The run used to end on TorchRL's ValueError; now the
-    failure names worker 0, which the restart then kills."""
+    after collector.timeout_s and exits. The failure names worker 0, not TorchRL's ValueError
+    on closing worker 1, and the restart then kills worker 0."""
     from collectors.factory import ProcessWorkers
     from collectors.supervisor import WorkerFailure
 
@@ -273,9 +273,8 @@ def test_a_worker_killed_or_stopped_while_starting_is_restarted(tmp_path, monkey
 
 @pytest.mark.slow
 def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tmp_path):
-    """Sync workers deliver in rounds: after a restart, the last round could wait on a worker the
-    gate no longer admits, all frames already in the buffer. The run ended with exit 1 then, and
-    later waited the batch timeout before ending."""
+    """Sync workers deliver in rounds: after a restart, the last round must not wait on a worker
+    the gate no longer admits once all frames are in the buffer (an exit 1, or the batch timeout)."""
     summary = kill_one_worker_and_finish(tmp_path, kill_at=1600, total=4000, extra=("collector.sync=true", "collector.batch_timeout_s=90"))
     assert summary["exit_code"] == 0 and summary["updates"] == (4000 - 400) // 4, summary  # UTD 0.25 past 400
     assert summary["finished_s"] < 90, summary

@@ -96,6 +96,89 @@ def test_a_crafted_state_never_runs(run_dir, tmp_path, capsys, command):
     assert _tree(run_dir) == before
 
 
+@pytest.mark.parametrize("part, value", [("progress", {"frames": "many"}), ("progress", {"shell": 1}),
+                                         ("learner", {"loss": 3}), ("rng", {"torch": "seed"})])
+@pytest.mark.parametrize("command", ["eval", "resume"])
+def test_a_forged_state_of_plain_values_is_one_line(run_dir, capsys, command, part, value):
+    """Tensors and plain values in the wrong places, with a manifest rewritten to match."""
+    for checkpoint in Checkpointer(run_dir / "checkpoints").complete():
+        state = torch.load(checkpoint / "state.pt", weights_only=True)
+        torch.save({**state, part: value}, checkpoint / "state.pt")
+        _rewrite_manifest(checkpoint, "state.pt")
+    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
+    code = main(args)
+    err = capsys.readouterr().err.strip()
+    if command == "eval" and part == "progress":  # eval reads the actor only
+        assert code == 0, err
+        return
+    # a generator's state is checked as the file is verified: the checkpoint counts as damaged
+    said = "verifies" if part == "rng" else "not of the form offpolicy writes"
+    assert code == 2 and len(err.splitlines()) == 1 and said in err, err
+
+
+@pytest.mark.parametrize("key", ["loss", "env"])
+@pytest.mark.parametrize("command", ["eval", "resume"])
+def test_a_module_shipped_with_the_run_folder_is_imported_only_when_vouched_for(
+    run_dir, tmp_path, capsys, monkeypatch, command, key
+):
+    """A config.yaml naming a module that lies beside it (on the path, as the working directory
+    is) never makes eval or resume run it; naming it on the command line does."""
+    marker, module = tmp_path / MARKER_NAME, f"planted_{command}_{key}"  # a module is imported once a process
+    (run_dir / f"{module}.py").write_text(f"import pathlib\npathlib.Path({str(marker)!r}).touch()\n")
+    monkeypatch.syspath_prepend(str(run_dir))
+    value = f"{module}:PlantedLoss" if key == "loss" else f"{module}:Pendulum-v1"
+    saved = run_dir / "config.yaml"
+    line = "loss: ''" if key == "loss" else "env: Pendulum-v1"
+    assert line in saved.read_text()
+    saved.write_text(saved.read_text().replace(line, f"{key}: {value}"))
+    before = _tree(run_dir)
+    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"give {key}={value} to import it" in err, err
+    assert not marker.exists()
+    assert _tree(run_dir) == before
+    main([*args, f"{key}={value}"])  # vouched for: imported (a module of no loss, of no env: refused next)
+    assert marker.exists()
+
+
+def test_an_installed_loss_module_named_by_the_run_evaluates(run_dir, capsys):
+    """TorchRL's losses are an installed package: a run that trained one evaluates as it is."""
+    saved = run_dir / "config.yaml"
+    saved.write_text(saved.read_text().replace("loss: ''", "loss: torchrl.objectives:SACLoss"))
+    assert main(["eval", str(run_dir), "--episodes", "1"]) == 0, capsys.readouterr().err
+
+
+def test_a_resume_refused_on_a_setting_keeps_the_runs_config(run_dir, capsys):
+    config = (run_dir / "config.yaml").read_text()
+    assert main(["train", f"resume={run_dir}", "total_frames=1600", "algo.width=32"]) == 2
+    assert "other network sizes" in capsys.readouterr().err
+    assert (run_dir / "config.yaml").read_text() == config
+    assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
+
+
+def test_a_run_trained_on_ray_evaluates_where_ray_is_absent(run_dir, capsys, monkeypatch):
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else find_spec(name, *a))
+    saved = run_dir / "config.yaml"
+    saved.write_text(saved.read_text().replace("backend: process", "backend: ray"))
+    assert main(["eval", str(run_dir), "--episodes", "1"]) == 0, capsys.readouterr().err
+
+
+def test_a_new_run_never_writes_over_a_folder_that_is_not_a_run(tmp_path, capsys):
+    folder = tmp_path / "data"
+    (folder / "buffer").mkdir(parents=True)
+    (folder / "buffer" / "frames.npy").write_bytes(b"1234")
+    (folder / "notes.txt").write_text("mine")
+    before = _tree(folder)
+    assert main(["train", "total_frames=2000", f"run_dir={folder}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds 'notes.txt', which is not a run's" in err, err
+    assert _tree(folder) == before
+
+
 @pytest.mark.parametrize("command", ["eval", "resume"])
 def test_a_pickle_dropped_into_the_buffer_folder_is_refused(run_dir, tmp_path, capsys, command):
     """TorchRL's ``rb.loads`` would unpickle ``prefetch.pkl``; a file offpolicy does not write
