@@ -147,6 +147,17 @@ class PrioritizedFrameReplayBuffer(FrameReplayBuffer, TensorDictPrioritizedRepla
     ``td_error``.
     """
 
+    def state_dict(self) -> dict:
+        """TorchRL's, with the learner's sum-tree and the count of frames it has marked: the
+        ``sync=False`` layout keeps them outside ``_sampler``, and TorchRL's own drops them."""
+        return {**super().state_dict(), "_prioritized_sampler": self.prioritized_sampler.state_dict(),
+                "_prioritized_sampler_write_count": self._prioritized_sampler_write_count}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        super().load_state_dict(state_dict)
+        self.prioritized_sampler.load_state_dict(state_dict["_prioritized_sampler"])
+        self._prioritized_sampler_write_count = state_dict["_prioritized_sampler_write_count"]
+
 
 class PlainViewMemmapStorage(LazyMemmapStorage):
     """TorchRL's memory-mapped storage, read through plain-tensor views of the same memory.

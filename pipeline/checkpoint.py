@@ -128,7 +128,9 @@ def _buffer_files(out: _HashedWriter, replay_buffer: ReplayBuffer) -> None:
             "n_step": replay_buffer.n_step, "leaves": leaves}
     sampler = getattr(replay_buffer, "_prioritized_sampler", None)
     if sampler is not None:
-        replay_buffer._catch_up_prioritized_sampler()  # the frames written since the last sample
+        # As the tree stands: frames written since the last sample are marked by the next one, in
+        # this run as in its resume, after the updates of the batches drawn ahead land (marking
+        # them here would let those updates give new frames the priorities of the rows they replaced).
         tree = torch.as_tensor(sampler._sum_tree[torch.arange(length)], dtype=torch.float64)
         out.write(PRIORITIES, [tree.numpy().data])
         top = sampler._max_priority[0]

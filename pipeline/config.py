@@ -203,6 +203,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             saved = OmegaConf.merge(schema, OmegaConf.load(base))
             _check_saved_imports(saved, base, overrides)
             cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist(_plain(overrides)))
+            _check_buffer_settings_kept(saved, cfg)
         config: TrainConfig = OmegaConf.to_object(cfg)
         # not a field: said by train() at start-up, after the checks, not saved with the config
         config.machine_choice = choose_defaults(config, _on_cuda(config.device))
@@ -264,6 +265,17 @@ def _check_saved_imports(saved, base: Path, overrides: list[str]) -> None:
         if key not in given and not _installed(module):
             raise ConfigError(f"{key}: {str(base)!r} names {value!r}, whose module {module!r} is not an installed "
                               f"package; give {key}={value} to import it")
+
+
+def _check_buffer_settings_kept(saved, cfg) -> None:
+    """A resume keeps what the stored transitions were made with: the discount inside n-step
+    returns, and the exponent and offset inside the stored priorities."""
+    kept = (["algo.gamma"] if saved.replay.n_step > 1 else []) + (["replay.alpha", "replay.eps"] if saved.replay.prioritized else [])
+    for key in kept:
+        before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
+        if before != after:
+            raise ConfigError(f"{key}: the run's buffer holds {'returns' if key == 'algo.gamma' else 'priorities'} made "
+                              f"with {before}; resume keeps it (got {after})")
 
 
 def _plain(overrides: list[str]) -> list[str]:

@@ -129,7 +129,8 @@ def test_training_stores_exact_targets_across_workers_batch_edges_and_a_restart(
 
 def test_a_resumed_run_keeps_its_n_step_and_priorities_and_says_so_when_changed(tmp_path, capsys):
     """Both together: a resume goes on with the stored n-step transitions and the priorities;
-    another n_step or a uniform buffer would not fit them, and is refused in one line."""
+    another n_step, discount, priority exponent or offset, or a uniform buffer would not fit
+    them, and is refused in one line."""
     import numpy as np
 
     from pipeline.cli import main
@@ -138,11 +139,13 @@ def test_a_resumed_run_keeps_its_n_step_and_priorities_and_says_so_when_changed(
                   "algo.batch_size=32", "init_random_frames=100", "total_frames=300", "eval_every=100000")
     run_dir = Path(summary["run_dir"])
     meta = Checkpointer(run_dir / "checkpoints").load_latest().buffer
-    assert meta["priorities"]["marked"] == meta["write_count"] == summary["buffer_size"]
-    for change, field in (("replay.n_step=3", "replay.n_step"), ("replay.prioritized=false", "replay.prioritized")):
-        assert main(["train", f"resume={run_dir}", change, "total_frames=800"]) == 2
+    assert 0 < meta["priorities"]["marked"] <= meta["write_count"] == summary["buffer_size"]  # the rest at the next sample
+    changes = [("replay.n_step=3", "replay.n_step"), ("replay.prioritized=false", "replay.prioritized"),
+               ("algo.gamma=0.5", "algo.gamma"), ("replay.alpha=0.7", "replay.alpha"), ("replay.eps=0.01", "replay.eps")]
+    for change, field in changes:
+        assert main(["train", f"resume={run_dir}", f"env={ENV}", change, "total_frames=800"]) == 2
         assert field in capsys.readouterr().err
-    assert main(["train", f"resume={run_dir}", "total_frames=800"]) == 0
+    assert main(["train", f"resume={run_dir}", f"env={ENV}", "total_frames=800"]) == 0
     check_targets(stored_rows(run_dir, tmp_path), 2)
     priorities = np.fromfile(Checkpointer(run_dir / "checkpoints").latest() / "buffer/priorities.bin")
     assert len(np.unique(priorities)) > len(priorities) // 2, "the sampled slots took their td errors"

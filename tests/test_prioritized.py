@@ -118,7 +118,7 @@ def test_slots_overwritten_past_a_full_buffer_take_the_largest_priority(tmp_path
 def test_priorities_survive_a_checkpoint_and_sample_as_before(tmp_path):
     saved = buffer(tmp_path, 30, 45, batch=16)  # past a wrap-around
     set_priorities(saved, torch.rand(30) * 2)
-    saved.extend(frames(3, start=45))  # written, not yet marked: the checkpoint marks them
+    saved.extend(frames(3, start=45))  # written, not yet marked: the next sample marks them
     checkpointer = Checkpointer(tmp_path / "checkpoints")
     checkpointer.save(48, {"learner": {}, "progress": {}}, saved)
     restored = make_replay_buffer(30, 16, tmp_path / "restored", priorities=PRIORITIES)
@@ -130,6 +130,37 @@ def test_priorities_survive_a_checkpoint_and_sample_as_before(tmp_path):
         replay.extend(frames(4, start=48))
         replay.indices = replay.sample()["index"]
     assert torch.equal(saved.indices, restored.indices)
+
+
+def test_a_checkpoint_between_a_sample_and_its_updates_keeps_new_frames_at_the_top(tmp_path):
+    """Batches drawn ahead are updated after the frames that overwrote their slots were written;
+    the sample after them marks those frames with the largest priority, checkpoint or not."""
+    replay_buffer = buffer(tmp_path, 20, 20, batch=20)
+    priority = torch.full((20,), 0.1)
+    priority[12] = 3.0
+    set_priorities(replay_buffer, priority)
+    drawn = replay_buffer.sample()  # the batches ahead
+    replay_buffer.extend(frames(5, start=20))  # slots 0-4 wrap around
+    Checkpointer(tmp_path / "checkpoints").save(25, {"learner": {}, "progress": {}}, replay_buffer)
+    drawn["td_error"] = torch.full((20,), 0.01)
+    replay_buffer.update_tensordict_priority(drawn)
+    replay_buffer.sample()
+    torch.testing.assert_close(tree(replay_buffer, range(5)), torch.full((5,), (3.0 + EPS) ** ALPHA))
+
+
+def test_torchrl_state_dict_round_trip_keeps_the_priorities(tmp_path):
+    """TorchRL code that saves a buffer with ``state_dict()`` gets its priorities back."""
+    saved = buffer(tmp_path, 30, 30, batch=16)
+    set_priorities(saved, torch.rand(30) * 2)
+    saved.extend(frames(4, start=30))
+    restored = make_replay_buffer(30, 16, tmp_path / "restored", priorities=PRIORITIES)
+    restored.load_state_dict(saved.state_dict())
+    assert torch.equal(tree(restored, range(30)), tree(saved, range(30)))
+    for replay in (saved, restored):
+        np.random.seed(3)
+        replay.indices = replay.sample()["index"]
+    assert torch.equal(saved.indices, restored.indices)
+    assert torch.equal(tree(restored, range(30)), tree(saved, range(30)))  # the 4 new frames marked alike
 
 
 def test_a_checkpoint_with_negative_priorities_is_refused_for_the_one_before(tmp_path, caplog):
