@@ -101,7 +101,7 @@ def _eval(args: list[str]) -> int:
     parser.add_argument("imports", nargs="*", metavar="loss=MODULE:CLASS | env=MODULE:ID",
                         help="the custom loss or env module the run's config names, vouched for: a run folder "
                              "alone never makes eval import code")
-    ns = parser.parse_args(args)
+    ns = parser.parse_intermixed_args(args)
     bad = [a for a in ns.imports if a.partition("=")[0] not in ("loss", "env") or not a.partition("=")[2]]
     if bad:
         parser.error(f"{bad[0]!r}: only loss=MODULE:CLASS and env=MODULE:ID are accepted after RUN_DIR")

@@ -138,7 +138,8 @@ def test_a_module_shipped_with_the_run_folder_is_imported_only_when_vouched_for(
     assert len(err.splitlines()) == 1 and f"give {key}={value} to import it" in err, err
     assert not marker.exists()
     assert _tree(run_dir) == before
-    main([*args, f"{key}={value}"])  # vouched for: imported (a module of no loss, of no env: refused next)
+    vouched = ["--episodes", "1", f"{key}={value}"] if command == "eval" else [f"{key}={value}"]
+    main([*args, *vouched])  # vouched for: imported (a module of no loss, of no env: refused next)
     assert marker.exists()
 
 
