@@ -49,6 +49,8 @@ def check_new_run(run_dir: Path, complete_checkpoint: bool) -> None:
     if complete_checkpoint:
         raise ConfigError(f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
                           "or give a new run_dir")
+    if not run_dir.is_dir():  # a file of that name: the claim says it cannot be written
+        return
     foreign = sorted(entry.name for entry in run_dir.iterdir() if entry.name not in RUN_FOLDER_ENTRIES)
     if foreign:
         raise ConfigError(f"run_dir: {str(run_dir)!r} holds {foreign[0]!r}, which is not a run's; give a new or empty "
