@@ -812,6 +812,12 @@ def main(argv: list[str]) -> int:
     unknown = [a for a in algos if a not in BENCHMARKED]
     if unknown:
         parser.error(f"--algos: unknown algo {unknown[0]!r}; accepted: {', '.join(BENCHMARKED)}")
+    for flag, path in (("--json", args.json), ("--md", args.md), ("--plot", args.plot)):
+        folder = Path(path).resolve().parent if path else None
+        if folder is not None and not (folder.is_dir() and os.access(folder, os.W_OK)):
+            parser.error(f"{flag}: {str(folder)!r} is not a folder this process can write to")  # before minutes of bench
+    if "peers" in parts and args.sota_sac and not (Path(args.sota_sac) / "sac.py").is_file():
+        parser.error(f"--sota-sac: {args.sota_sac!r} has no sac.py (a copy of pytorch/rl's sota-implementations/sac)")
     if parts - {"learner", "replay"}:  # every other part steps the env
         try:
             inspect_env(args.env)

@@ -107,9 +107,11 @@ def _eval(args: list[str]) -> int:
         parser.error(f"{bad[0]!r}: only loss=MODULE:CLASS and env=MODULE:ID are accepted after RUN_DIR")
     from pipeline.evaluate_run import evaluate_run
 
+    from collectors.envs import EnvError
+
     try:
         mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes, tuple(ns.imports))
-    except (ConfigError, FileNotFoundError) as err:
+    except (ConfigError, EnvError, FileNotFoundError) as err:
         return _fail(str(err))
     print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f} (checkpoint {checkpoint})")
     return 0

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -200,7 +201,11 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
                 cfg = hydra_compose("config", overrides=overrides)
             cfg = OmegaConf.merge(schema, cfg)
         else:
-            saved = OmegaConf.merge(schema, OmegaConf.load(base))
+            try:
+                loaded = OmegaConf.load(base)
+            except (OSError, yaml.YAMLError) as err:
+                raise ConfigError(f"resume: {str(base)!r} does not read ({type(err).__name__})") from None
+            saved = OmegaConf.merge(schema, loaded)
             _check_saved_imports(saved, base, overrides)
             cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist(_plain(overrides)))
             _check_buffer_settings_kept(saved, cfg)

@@ -15,13 +15,16 @@ import argparse
 import json
 import logging
 import statistics
+import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from collectors.envs import EnvError, inspect_env
 from pipeline.algos import BENCHMARKED
 from pipeline.arguments import Parser
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose, saved_imports
@@ -35,7 +38,20 @@ INTERRUPTED = frozenset(StopSignals.CODES.values())  # Ctrl-C, SIGTERM, SIGHUP
 EVAL_CURVE = "eval_curve.json"
 
 
+class GridError(Exception):
+    """A grid that cannot go on (a run folder of other settings, a run that cannot start, an
+    unreadable results file): one line and exit code 2."""
+
+
 def main(argv: list[str]) -> int:
+    try:
+        return _main(argv)
+    except GridError as err:
+        print(f"offpolicy learning: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str]) -> int:
     parser = Parser(prog="offpolicy learning", description=__doc__.splitlines()[0])
     parser.add_argument("--grid", default="learning",
                         help="the grid file: a name in configs/ (learning, mujoco-suite) or a path to a YAML file")
@@ -52,8 +68,11 @@ def main(argv: list[str]) -> int:
     grid_path = Path(args.grid) if args.grid.endswith((".yaml", ".yml")) else CONFIG_DIR / f"{args.grid}.yaml"
     try:
         grid = OmegaConf.to_container(OmegaConf.load(grid_path))
-    except (OSError, OmegaConfBaseException) as err:
+    except (OSError, OmegaConfBaseException, yaml.YAMLError) as err:
         parser.error(f"--grid: {str(grid_path)!r} does not read ({type(err).__name__})")
+    problem = _grid_problem(grid)
+    if problem:
+        parser.error(f"--grid: {str(grid_path)!r}: {problem}")
     envs = args.envs.split(",") if args.envs else list(grid["envs"])
     unknown = [e for e in envs if e not in grid["envs"]]
     if unknown:
@@ -62,13 +81,17 @@ def main(argv: list[str]) -> int:
     if set(algos) - set(BENCHMARKED):
         parser.error(f"--algos: unknown algo {sorted(set(algos) - set(BENCHMARKED))[0]!r}; accepted: {', '.join(BENCHMARKED)}")
     def seeds_of(env: str) -> list[int]:
-        return args.seeds if args.seeds is not None else grid["envs"][env].get("seeds", grid["seeds"])
+        return args.seeds if args.seeds is not None else grid["envs"][env].get("seeds", grid.get("seeds"))
 
     out = Path(args.out)
     if args.compare:
         return compare([Path(f) for f in args.compare.split(",")], envs, out)
     if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
         for env in envs:
+            try:
+                inspect_env(env)
+            except EnvError as err:
+                parser.error(str(err))
             for algo in algos:
                 spec = grid["envs"][env]
                 try:
@@ -132,9 +155,40 @@ def _overrides(spec: dict, algo: str, extra: list[str]) -> list[str]:
 
 def _seeds(text: str) -> list[int]:
     try:
-        return [int(seed) for seed in text.split(",")]
+        seeds = [int(seed) for seed in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"integers, comma-separated; got {text!r}") from None
+    if not _valid_seeds(seeds):
+        raise argparse.ArgumentTypeError(f"distinct integers in [0, 2^31), comma-separated; got {text!r}")
+    return seeds
+
+
+def _valid_seeds(seeds) -> bool:
+    return (isinstance(seeds, list) and bool(seeds) and len(set(seeds)) == len(seeds)
+            and all(type(seed) is int and 0 <= seed < 2**31 for seed in seeds))
+
+
+#: An env entry's optional keys, their kinds and what their absence means.
+_ENV_KEYS = {"overrides": (list, []), "algo_overrides": (dict, {}), "targets": (dict, {}), "references": (str, ""),
+             "reference_lines": (dict, {})}
+
+
+def _grid_problem(grid) -> str:
+    """What keeps a grid file from running ("" when nothing), said before any run trains; the
+    optional keys of each env get their defaults."""
+    if not isinstance(grid, dict) or not isinstance(grid.get("envs"), dict) or not grid["envs"]:
+        return "it has no envs: mapping"
+    for env, spec in grid["envs"].items():
+        if not isinstance(spec, dict):
+            return f"envs.{env} is not a mapping"
+        if not (type(spec.get("frames")) is int and spec["frames"] > 0):
+            return f"envs.{env}.frames is not a positive integer"
+        if not _valid_seeds(spec.get("seeds", grid.get("seeds"))):
+            return f"envs.{env}: seeds (its own or the file's) are not distinct integers in [0, 2^31)"
+        for key, (kind, default) in _ENV_KEYS.items():
+            if not isinstance(spec.setdefault(key, default), kind):
+                return f"envs.{env}.{key} is not a {kind.__name__}"
+    return ""
 
 
 def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:
@@ -159,10 +213,9 @@ def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
         return
     try:  # a field added since the run was trained counts at its default
         saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.load(saved_path))
-    except OmegaConfBaseException as err:
-        raise SystemExit(
-            f"offpolicy learning: error: {saved_path} does not fit this version ({str(err).splitlines()[0]}); "
-            "delete the run or pass another --out"
+    except (OSError, OmegaConfBaseException, yaml.YAMLError) as err:
+        raise GridError(
+            f"{saved_path} does not fit this version ({str(err).splitlines()[0]}); delete the run or pass another --out"
         ) from None
     saved = dict(_leaves(OmegaConf.to_container(saved)))
     wanted = dict(_leaves(OmegaConf.to_container(OmegaConf.structured(cfg))))
@@ -171,10 +224,7 @@ def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
         if not any(key == name or key.startswith(name + ".") for name in _NOT_SETUP) and saved.get(key) != wanted.get(key)
     )
     if differ:
-        raise SystemExit(
-            f"offpolicy learning: error: {run_dir} was trained with other settings ({', '.join(differ)}); "
-            "delete it or pass another --out"
-        )
+        raise GridError(f"{run_dir} was trained with other settings ({', '.join(differ)}); delete it or pass another --out")
 
 
 def _leaves(tree: dict, prefix: str = ""):
@@ -196,9 +246,12 @@ def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
             vouched = [f"{key}={value}" for key, value in saved_imports(cfg).items()]
             cfg = compose([f"resume={run_dir}", f"total_frames={frames}", *vouched], base=run_dir / "config.yaml")
         except ConfigError as err:
-            raise SystemExit(f"offpolicy learning: error: {run_dir}: {err}") from None
+            raise GridError(f"{run_dir}: {err}") from None
     log.info("learning benchmark: %s %s seed %d, %d frames -> %s", cfg.env, cfg.algo.name, cfg.seed, frames, run_dir)
-    return train(cfg)["exit_code"]
+    try:
+        return train(cfg)["exit_code"]
+    except (ConfigError, EnvError) as err:  # a run folder that cannot be written, workers that cannot start
+        raise GridError(f"{run_dir}: {err}") from None
 
 
 def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:
@@ -272,8 +325,12 @@ def compare(folders: list[Path], envs: list[str], out: Path) -> int:
     for folder in folders:
         try:
             grids[folder.name] = [r for r in json.loads((folder / "results.json").read_text()) if r["env"] in envs]
+            if not all(isinstance(r["algo"], str) and isinstance(r["final_return"], (int, float))
+                       and all(isinstance(f, (int, float)) and isinstance(v, (int, float)) for f, v in r["curve"])
+                       for r in grids[folder.name]):
+                raise ValueError("a row without its algo, final return or curve")
         except (OSError, ValueError, KeyError, TypeError) as err:
-            raise SystemExit(f"offpolicy learning: error: --compare: {folder / 'results.json'} does not read ({err})") from None
+            raise GridError(f"--compare: {folder / 'results.json'} does not read ({err})") from None
     rows = ["| env | algo | grid | seeds | final return, mean ± std | per seed |", "|---|---|---|---|---|---|"]
     for env in envs:
         for algo in BENCHMARKED:

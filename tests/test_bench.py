@@ -53,6 +53,11 @@ def test_quick_bench_writes_every_part(tmp_path):
         ("bench --parts collection --env CartPole-v1", "CartPole-v1"),  # a discrete action space
         ("learning --algos sac_v2", "'sac_v2'"),
         ("learning --seeds 0,one", "--seeds"),
+        ("learning --seeds 0,0", "--seeds"),
+        ("learning --seeds 0,-1", "--seeds"),
+        ("bench --parts learner --json /nonexistent/bench.json", "--json"),
+        ("bench --parts learner --md /nonexistent/bench.md", "--md"),
+        ("bench --parts peers --sota-sac /nonexistent", "--sota-sac"),
         ("learning --envs NoSuchEnv-v0", "NoSuchEnv-v0"),
         ("learning --grid no-such-grid", "--grid"),
         ("learning --grid mujoco-suite --envs Pendulum-v1", "Pendulum-v1"),

@@ -4,6 +4,7 @@ command, and (slow) the Pendulum target with 2 workers."""
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -112,7 +113,7 @@ def test_a_damaged_summary_is_a_run_to_train_again_not_a_crash(tmp_path, monkeyp
     assert calls == [0]
 
 
-def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not_reused(tmp_path, monkeypatch):
+def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not_reused(tmp_path, monkeypatch, capsys):
     import pipeline.train
 
     seen = []
@@ -131,8 +132,9 @@ def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not
                   "eval_episodes=10", "checkpoint_every=400", f"run_dir={run_dir}", "logger.progress=false"]
     other = compose(other_args)
     OmegaConf.save(OmegaConf.structured(other), run_dir / "config.yaml")
-    with pytest.raises(SystemExit, match=r"td3-seed0 was trained with other settings \(algo.lr\)"):
-        main(argv)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(r"td3-seed0 was trained with other settings \(algo.lr\)", err), err
     # A field added since a run was trained counts at its default: that run is still this grid's.
     same = OmegaConf.to_container(OmegaConf.structured(compose([*other_args, "algo.lr=1e-3"])))
     del same["threads"]
@@ -186,5 +188,49 @@ def test_compare_puts_grids_side_by_side(tmp_path, capsys):
     table = (out / "compare.md").read_text()
     assert "| Pendulum-v1 | sac | uniform | 2 | -160 ± 10 | -150, -170 |" in table
     assert "| Pendulum-v1 | sac | n_step3 | 2 | -150 ± 10 | -140, -160 |" in table
-    with pytest.raises(SystemExit, match="results.json"):
-        main(["--envs", "Pendulum-v1", "--out", str(out), "--compare", str(tmp_path / "missing")])
+    assert main(["--envs", "Pendulum-v1", "--out", str(out), "--compare", str(tmp_path / "missing")]) == 2
+    assert "results.json" in capsys.readouterr().err
+    (tmp_path / "partial").mkdir()
+    (tmp_path / "partial" / "results.json").write_text(json.dumps([{"env": "Pendulum-v1", "algo": "sac"}]))
+    assert main(["--envs", "Pendulum-v1", "--out", str(out), "--compare", str(tmp_path / "partial")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "partial/results.json does not read" in err, err
+
+
+@pytest.mark.parametrize("text, culprit", [
+    ("envs: [", "does not read"),
+    ("seeds: [0]\n", "no envs: mapping"),
+    ("seeds: [0]\nenvs:\n  Pendulum-v1: {overrides: []}\n", "envs.Pendulum-v1.frames"),
+    ("seeds: [0, 0]\nenvs:\n  Pendulum-v1: {frames: 2000}\n", "seeds"),
+    ("envs:\n  Pendulum-v1: {frames: 2000}\n", "seeds"),
+    ("seeds: [0]\nenvs:\n  Pendulum-v1: {frames: 2000, targets: -200}\n", "envs.Pendulum-v1.targets"),
+])
+def test_a_bad_grid_file_is_one_line_before_any_run(tmp_path, capsys, monkeypatch, text, culprit):
+    import pipeline.train
+
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: pytest.fail("a run started"))
+    (tmp_path / "grid.yaml").write_text(text)
+    with pytest.raises(SystemExit) as exit:
+        main(["learning", "--grid", str(tmp_path / "grid.yaml"), "--algos", "sac", "--out", str(tmp_path / "out")])
+    assert exit.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and culprit in err, err
+
+
+def test_a_grid_with_only_its_optional_keys_left_out_runs(tmp_path, monkeypatch):
+    import pipeline.train
+
+    seen = []
+    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append(cfg.seed) or {"exit_code": 130})
+    (tmp_path / "grid.yaml").write_text("envs:\n  Pendulum-v1: {frames: 2000, seeds: [3]}\n")
+    assert main(["learning", "--grid", str(tmp_path / "grid.yaml"), "--algos", "sac", "--out", str(tmp_path / "out")]) == 130
+    assert seen == [3]
+
+
+def test_a_run_that_cannot_start_stops_the_grid_in_one_line(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.write_text("a file where the grid's folder would go")
+    argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0", "--frames", "2000", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("offpolicy learning: error: ") and "run_dir: cannot write" in err[-1], err

@@ -158,6 +158,18 @@ def test_a_resume_refused_on_a_setting_keeps_the_runs_config(run_dir, capsys):
     assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
 
 
+@pytest.mark.parametrize("command", ["eval", "resume"])
+def test_a_garbled_config_or_a_missing_env_is_one_line(run_dir, capsys, command):
+    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
+    assert main([*args, "env=NoSuchEnv-v0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "NoSuchEnv-v0" in err, err
+    (run_dir / "config.yaml").write_text("env: [")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "config.yaml' does not read" in err, err
+
+
 def test_a_run_trained_on_ray_evaluates_where_ray_is_absent(run_dir, capsys, monkeypatch):
     import importlib.util
 
