@@ -5,7 +5,7 @@ The grid, the frames per env, the targets and the published references are in a 
 1M frames (``configs/<name>.yaml``, or a path). Each run is an ordinary ``offpolicy train`` job under
 ``OUT/<env>/<algo>-seed<seed>``; a run whose summary.json says it finished is not trained
 again, and a run that was interrupted resumes from its checkpoint, so an interrupted benchmark
-continues where it stopped. Ctrl-C or SIGTERM stop the whole grid. Results: ``OUT/results.json``,
+continues where it stopped. Ctrl-C, SIGTERM or SIGHUP stop the whole grid. Results: ``OUT/results.json``,
 ``OUT/table.md`` and ``OUT/curves-<env>.png`` (deterministic evaluation returns over frames).
 """
 
