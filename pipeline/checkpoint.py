@@ -86,10 +86,13 @@ def set_rng_state(state: dict) -> None:
     cuda = state.get("cuda")  # absent when saved without CUDA
     if cuda is not None and torch.cuda.is_initialized() and len(cuda) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(cuda)
-    numpy = state["numpy"]
-    np.random.set_state((numpy["kind"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"],
-                         numpy["has_gauss"], numpy["gauss"]))
+    np.random.set_state(_numpy_state(state["numpy"]))
     random.setstate(state["python"])
+
+
+def _numpy_state(saved: dict) -> tuple:
+    """NumPy's legacy generator state from its checkpointed form (``rng_state``)."""
+    return saved["kind"], saved["keys"].numpy().astype(np.uint32), saved["pos"], saved["has_gauss"], saved["gauss"]
 
 
 class _HashedWriter:
@@ -283,9 +286,7 @@ def _rng_fits(rng) -> bool:
     ``Progress.from_state``)."""
     try:
         torch.Generator().set_state(rng["torch"])
-        numpy = rng["numpy"]
-        np.random.RandomState().set_state((numpy["kind"], numpy["keys"].numpy().astype(np.uint32), numpy["pos"],
-                                           numpy["has_gauss"], numpy["gauss"]))
+        np.random.RandomState().set_state(_numpy_state(rng["numpy"]))
         random.Random().setstate(rng["python"])
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError):
         return False

@@ -105,9 +105,8 @@ def _eval(args: list[str]) -> int:
     bad = [a for a in ns.imports if a.partition("=")[0] not in ("loss", "env") or not a.partition("=")[2]]
     if bad:
         parser.error(f"{bad[0]!r}: only loss=MODULE:CLASS and env=MODULE:ID are accepted after RUN_DIR")
-    from pipeline.evaluate_run import evaluate_run
-
     from collectors.envs import EnvError
+    from pipeline.evaluate_run import evaluate_run
 
     try:
         mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes, tuple(ns.imports))

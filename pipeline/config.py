@@ -234,12 +234,15 @@ def _check_read(algo: str, overrides: list[str]) -> None:
             raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={readers})")
 
 
+def _module_of(key: str, value: str) -> str:
+    """The module a ``loss`` ('package.module:Class') or an ``env`` ('package.module:Id') imports; "" for none."""
+    return value.partition(":")[0] if key == "loss" else value.rpartition(":")[0]
+
+
 def saved_imports(saved) -> dict[str, str]:
     """The code a run's config names, by field: a custom ``loss`` and an env registered by
     ``module:Id`` are imported to be built."""
-    named = {"loss": saved.loss if saved.loss.partition(":")[0] else "",
-             "env": saved.env if saved.env.rpartition(":")[0] else ""}
-    return {key: value for key, value in named.items() if value}
+    return {key: value for key, value in (("loss", saved.loss), ("env", saved.env)) if _module_of(key, value)}
 
 
 def _installed(module: str) -> bool:
@@ -266,7 +269,7 @@ def _check_saved_imports(saved, base: Path, overrides: list[str]) -> None:
     or ``resume=`` run a module shipped beside it."""
     given = {o.partition("=")[0].lstrip("+~") for o in overrides}
     for key, value in saved_imports(saved).items():
-        module = value.partition(":")[0] if key == "loss" else value.rpartition(":")[0]
+        module = _module_of(key, value)
         if key not in given and not _installed(module):
             raise ConfigError(f"{key}: {str(base)!r} names {value!r}, whose module {module!r} is not an installed "
                               f"package; give {key}={value} to import it")

@@ -42,13 +42,9 @@ RUN_FOLDER_ENTRIES = frozenset({".lock", "config.yaml", "tb", "checkpoints", "su
                                 "insert_gate", "eval_curve.json"})
 
 
-def check_new_run(run_dir: Path, complete_checkpoint: bool) -> None:
-    """A new run starts in a new or empty folder, or over a run that never checkpointed: it
-    rewrites the folder's buffer and faults, so a run to continue, or anything that is not a
-    run's, stops it in one line."""
-    if complete_checkpoint:
-        raise ConfigError(f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
-                          "or give a new run_dir")
+def check_only_run_files(run_dir: Path) -> None:
+    """A new run rewrites its folder's buffer and faults: a folder holding anything a run does
+    not write stops it in one line."""
     if not run_dir.is_dir():  # a file of that name: the claim says it cannot be written
         return
     foreign = sorted(entry.name for entry in run_dir.iterdir() if entry.name not in RUN_FOLDER_ENTRIES)

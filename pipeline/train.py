@@ -46,7 +46,7 @@ from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import evaluate
 from pipeline.learner import check_writes_priority, policy_lag
 from pipeline.machine import cores as machine_cores
-from pipeline.run_folder import check_buffer_fits, check_new_run, claimed, default_run_dir, frames_lost, strict_json
+from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
@@ -107,11 +107,14 @@ def _train(cfg: TrainConfig, info: EnvInfo) -> dict:
             raise ConfigError(f"resume: {err}") from None
         check_buffer_fits(resumed.buffer, cfg.replay)
     created = not run_dir.exists()
-    if resumed is None and not created:  # before the claim's lock file is written into it
-        check_new_run(run_dir, Checkpointer(run_dir / "checkpoints").complete())
+    if resumed is None and not created:  # before the claim writes its lock file into the folder
+        check_only_run_files(run_dir)
     with claimed(run_dir):
-        if resumed is None:  # again, holding the claim: a run that checkpointed meanwhile
-            check_new_run(run_dir, Checkpointer(run_dir / "checkpoints").complete())
+        if resumed is None and Checkpointer(run_dir / "checkpoints").complete():
+            raise ConfigError(
+                f"run_dir: {str(run_dir)!r} holds a run already; resume={run_dir} continues it, "
+                "or give a new run_dir"
+            )
         try:
             summary = TrainingRun(cfg, info, run_dir, resumed).run()
         except ConfigError:  # a loss that cannot be built from these settings: no run to keep
