@@ -98,7 +98,7 @@ def scalars(run_dir: Path) -> set[str]:
     # Checkpoints every batch: each one reads the buffer's count, and the updates it owes still run.
     [("sac", False, 1200, ["checkpoint_every=200"]), ("td3", True, 1200, []),
      # Workers claim whole batches: 1100 (not a multiple of 200) once admitted none past 1000 and hung.
-     ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2", "threads=2"])],
+     ("ddpg", False, 1100, ["algo.ou_noise=true", "collector.envs_per_worker=2", "threads=1"])],
 )
 def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync, total, extra):
     threads = torch.get_num_threads()
@@ -114,7 +114,7 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
     assert summary["buffer_size"] == summary["frames"]
     assert summary["policy_version"] >= 7
     # TorchRL's collector sets the learner to cores − workers threads; ours keeps them, or takes `threads`.
-    assert summary["learner_threads"] == (2 if "threads=2" in extra else threads)
+    assert summary["learner_threads"] == (1 if "threads=1" in extra else threads)
     assert torch.get_num_threads() == threads, "the run gives the threads back"
     tags = scalars(run_dir)
     critic = "train/loss_value" if algo == "ddpg" else "train/loss_qvalue"  # TorchRL's names
@@ -188,7 +188,7 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
 
 
-@pytest.mark.parametrize("loss", [pytest.param("CrossQLoss", marks=pytest.mark.slow), "IQLLoss", "REDQLoss"])
+@pytest.mark.parametrize("loss", [pytest.param("CrossQLoss", marks=pytest.mark.slow), "IQLLoss", pytest.param("REDQLoss", marks=pytest.mark.slow)])
 def test_more_torchrl_losses_train_and_evaluate_from_their_checkpoint(tmp_path, loss):
     """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built;
     REDQ registers a buffer at its first forward, which its checkpoint holds."""

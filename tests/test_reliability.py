@@ -43,6 +43,7 @@ def buffer_sizes(run_dir: Path) -> list[float]:
     return [e.value for e in acc.Scalars("train/buffer_size")]
 
 
+@pytest.mark.slow  # the restart path is also in the SIGKILLed-worker test
 def test_env_raising_in_one_worker_is_restarted_and_the_run_finishes(tmp_path, monkeypatch):
     monkeypatch.setenv("FAULT_STEP", "300")
     monkeypatch.setenv("FAULT_ONCE", str(tmp_path / "fault-fired"))
@@ -301,6 +302,7 @@ def test_sigkill_of_a_worker_at_random_times(tmp_path, trial):
     print(f"trial {trial}: SIGKILL at {kill_at} claimed frames, detected in {summary['detection_s']:.2f} s")
 
 
+@pytest.mark.slow  # a damaged checkpoint's resume is also in test_run_folder.py
 def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
     """The learner SIGKILLed while the next checkpoint is half written: its workers die with it;
     resume loads the previous checkpoint, logs the frames lost, and the run goes on with

@@ -327,6 +327,7 @@ def test_missing_folders_and_the_checkpoint_eval_used_are_named(run_dir, tmp_pat
     assert f"(checkpoint {Checkpointer(run_dir / 'checkpoints').latest()})" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # the counts across a resume are also in test_pipeline.py, the signals in test_reliability.py
 def test_ctrl_c_then_resume_starts_cleanly_with_the_exact_counts(tmp_path):
     """Ctrl-C reaches the whole process group, workers included; the resume then spends no
     restart (before, the learner owed updates the gate waited for, and the workers timed out)."""

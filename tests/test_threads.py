@@ -46,6 +46,21 @@ def test_the_faster_count_is_kept_and_measured_again_later():
     assert tuner.used[1] > 0 and tuner.used[2] > 0
 
 
+def test_a_load_that_starts_between_probes_is_met_at_once():
+    """The next periodic probe is far off; updates at the kept count turning several times
+    slower (another process took a core) start one now, and drift under that factor does not."""
+    tuner = ThreadTuner([2, 1], probe_s=0.05, period_s=1000.0, warmup=2)
+    tuner.apply()
+    _run(tuner, _update({2: 0.004, 1: 0.012}), 5.0, until=lambda: tuner.used[1] > 0 and not tuner.probing)
+    assert tuner.current == 2
+    probed = tuner.used[1]
+    _run(tuner, _update({2: 0.006, 1: 0.012}), 0.5)  # 1.5 times slower: no probe
+    assert tuner.used[1] == probed and tuner.current == 2
+    start = time.monotonic()
+    _run(tuner, _update({2: 0.04, 1: 0.004}), 5.0, until=lambda: tuner.current == 1 and not tuner.probing)
+    assert tuner.current == 1 == torch.get_num_threads() and time.monotonic() - start < 2.0
+
+
 def test_a_fixed_count_never_changes():
     tuner = ThreadTuner([1], probe_s=0.01, period_s=0.0, warmup=0)
     tuner.apply()
