@@ -2,8 +2,9 @@
 # against the published tables. Same layout as learning.yaml; an env's `seeds` replace the file's.
 # Targets: the best reference at equal frames. `reference_lines` are drawn on the curves (gray).
 # The references ran older env versions (v1 for the TD3 paper, v2-v4 for the others): v5 changed
-# the models' physics details, and Ant's contact forces left the observation after v3, so a row
-# compares across versions, as each row's `references` says.
+# the models' physics details, and Ant's observation of its contact forces differs (v4 left them
+# out by default; v5 observes them, 105 values in all), so a row compares across versions, as
+# each row's `references` says.
 seeds: [0, 1]
 envs:
   Hopper-v5:
@@ -23,7 +24,7 @@ envs:
   Ant-v5:
     frames: 300000
     targets: {sac: 3561}
-    references: "at 300k: Tianshou SAC 3,561 (Ant-v3); TD3 paper 1,953 (TD3, Ant-v1); Ant-v5 observes no contact forces"
+    references: "at 300k: Tianshou SAC 3,561 (Ant-v3); TD3 paper 1,953 (TD3, Ant-v1); Ant-v5 observes its contact forces (105 values)"
     reference_lines: {"Tianshou SAC (v3)": 3561, "TD3 paper, TD3 (v1)": 1953}
     overrides:
       - init_random_frames=10000
