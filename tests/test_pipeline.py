@@ -188,7 +188,7 @@ def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
 
 
-@pytest.mark.parametrize("loss", [pytest.param("CrossQLoss", marks=pytest.mark.slow), "IQLLoss", pytest.param("REDQLoss", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("loss", [pytest.param(name, marks=pytest.mark.slow) for name in ("CrossQLoss", "IQLLoss", "REDQLoss")])
 def test_more_torchrl_losses_train_and_evaluate_from_their_checkpoint(tmp_path, loss):
     """CrossQ keeps no target networks (nothing to soft-update); IQL needs V(s), which is built;
     REDQ registers a buffer at its first forward, which its checkpoint holds."""

@@ -51,6 +51,7 @@ def assert_all_gone(processes: list[psutil.Process], timeout: float) -> None:
     assert not alive, [command_line(p)[:80] for p in alive]
 
 
+@pytest.mark.slow  # the default run trains on Ray in its signal and NaN tests
 def test_sac_trains_on_ray_and_survives_a_killed_actor(tmp_path):
     """Past the warm-up, updates run, the weights reach the actors (the policy version recorded
     in the collected frames advances), a SIGKILLed actor is restarted, summary.json is written,
