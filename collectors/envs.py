@@ -13,8 +13,9 @@ import mujoco
 import numpy as np
 import torch
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
-from torchrl.data import Bounded
-from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymWrapper, InitTracker, RewardSum, TransformedEnv
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Unbounded
+from torchrl.envs import EnvBase, GymWrapper, InitTracker, TransformedEnv
 
 from collectors.guard import EnvGuard, VectorEnvGuard, described, die_with_parent
 from collectors.mujoco_log import gym_make
@@ -70,15 +71,14 @@ class CollectionShape:
 def make_env(
     env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False
 ) -> EnvBase:
-    """One TorchRL env; ``num_envs`` > 1 steps a gymnasium sync vector env of that size inside it.
+    """One TorchRL env (a ``ReturnGymWrapper``); ``num_envs`` > 1 steps a gymnasium sync vector
+    env of that size inside it.
 
-    MuJoCo observations are float64: ``DoubleToFloat`` casts them for the float32 networks.
-    ``RewardSum`` carries the running return, so the learner reads training returns off the
-    buffer. ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with
-    state to reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a
-    one-env step here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``, and a
-    vector env in a ``VectorEnvGuard`` that checks the batch. The MuJoCo envs of a vector env
-    share one model (``share_mujoco_model``) unless ``worker.share_model`` is false.
+    ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with state to
+    reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a one-env step
+    here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``, and a vector env in a
+    ``VectorEnvGuard`` that checks the batch. The MuJoCo envs of a vector env share one model
+    (``share_mujoco_model``) unless ``worker.share_model`` is false.
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
@@ -93,11 +93,59 @@ def make_env(
         vector = gym.vector.SyncVectorEnv(
             [partial(_itself, env) for env in envs], autoreset_mode=gym.vector.AutoresetMode.DISABLED
         )
-        env = GymWrapper(vector if worker is None else VectorEnvGuard(vector))
+        env = ReturnGymWrapper(vector if worker is None else VectorEnvGuard(vector))
     else:
-        env = GymWrapper(_make_gym(env_id, worker, 0))
-    transforms = [DoubleToFloat(), InitTracker(), RewardSum()] if episode_starts else [DoubleToFloat(), RewardSum()]
-    return TransformedEnv(env, Compose(*transforms))
+        env = ReturnGymWrapper(_make_gym(env_id, worker, 0))
+    return TransformedEnv(env, InitTracker()) if episode_starts else env
+
+
+class ReturnGymWrapper(GymWrapper):
+    """TorchRL's ``GymWrapper`` that also does what ``DoubleToFloat`` and ``RewardSum`` would.
+
+    float64 observations (MuJoCo's) come out as float32, for the float32 networks, and
+    "episode_reward" carries each env's running return, so the learner reads training returns
+    off the buffer. Both are done inside one ``_step``: as transforms, the ``TransformedEnv``
+    around the env cloned and completed the step's TensorDict once more, a tenth of a worker's
+    rollout at 16 envs (``docs/performance.md``). The step reads the outputs of a flat Box
+    env directly (``inspect_env`` accepts no other), without TorchRL's info readers or frame skip.
+    """
+
+    def _make_specs(self, env: gym.Env, batch_size=None) -> None:
+        super()._make_specs(env, batch_size)
+        observation = self.observation_spec["observation"]
+        if observation.dtype == torch.float64:
+            self.observation_spec["observation"] = observation = observation.to(torch.float32)
+        self._observation_dtype = torch.empty((), dtype=observation.dtype).numpy().dtype
+        self.observation_spec["episode_reward"] = Unbounded(shape=(*self.batch_size, 1), device=self.device)
+        self._return = torch.zeros(*self.batch_size, 1, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self.read_action(tensordict.get("action"))
+        obs, reward, terminated, truncated, _ = self._env.step(action)
+        shape = self._return.shape
+        reward = torch.as_tensor(reward, dtype=torch.float32).reshape(shape)
+        terminated = torch.as_tensor(terminated).reshape(shape)
+        truncated = torch.as_tensor(truncated).reshape(shape)
+        self._return = self._return + reward
+        out = {
+            "observation": torch.from_numpy(np.array(obs, dtype=self._observation_dtype)),
+            "reward": reward,
+            "terminated": terminated,
+            "truncated": truncated,
+            "done": terminated | truncated,
+            "episode_reward": self._return,
+        }
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        out = super()._reset(tensordict, **kwargs)
+        if reset is None:
+            self._return = torch.zeros_like(self._return)
+        else:
+            self._return = self._return.masked_fill(reset.reshape(self._return.shape), 0.0)
+        out.set("observation", out.get("observation").to(self.observation_spec["observation"].dtype))
+        return out.set("episode_reward", self._return)
 
 
 def share_mujoco_model(envs: list[gym.Env]) -> int:

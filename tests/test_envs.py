@@ -1,4 +1,5 @@
-"""The envs a worker steps: MuJoCo envs of one vector env share their model, never their state."""
+"""The envs a worker steps: what TorchRL's own wrapper and transforms would give, and MuJoCo envs
+of one vector env share their model, never their state."""
 
 from __future__ import annotations
 
@@ -10,9 +11,37 @@ from pathlib import Path
 import gymnasium as gym
 import mujoco
 import numpy as np
+import pytest
+import torch
+from torchrl.envs import Compose, DoubleToFloat, GymWrapper, RewardSum, TransformedEnv
 
 from collectors.envs import WorkerSpec, make_env, share_mujoco_model
 from collectors.mujoco_log import gym_make
+
+
+@pytest.mark.parametrize("env_id, num_envs", [("Hopper-v5", 4), ("Pendulum-v1", 1)])
+def test_an_env_steps_as_torchrls_wrapper_with_its_cast_and_return_transforms(env_id, num_envs):
+    """``ReturnGymWrapper`` folds ``DoubleToFloat`` and ``RewardSum`` into its step: every key,
+    dtype and value of a rollout, resets of single envs of the batch included, is TorchRL's."""
+    if num_envs > 1:
+        vector = gym.vector.SyncVectorEnv([lambda: gym_make(env_id)] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        reference = TransformedEnv(GymWrapper(vector), Compose(DoubleToFloat(), RewardSum()))
+    else:
+        reference = TransformedEnv(GymWrapper(gym_make(env_id)), Compose(DoubleToFloat(), RewardSum()))
+    ours = make_env(env_id, num_envs)
+    actions = torch.rand(300, *ours.action_spec.shape) * 2 - 1
+
+    def rollout(env):
+        env.set_seed(3)
+        steps = iter(actions.clamp(ours.action_spec.space.low, ours.action_spec.space.high))
+        return env.rollout(300, lambda td: td.set("action", next(steps)), break_when_any_done=False)
+
+    expected, got = rollout(reference), rollout(ours)
+    assert int(expected["next", "done"][:-1].sum()) > 0  # episodes ended and restarted inside the rollout
+    assert set(got.keys(True, True)) == set(expected.keys(True, True))
+    for key in expected.keys(True, True):
+        assert got.get(key).dtype == expected.get(key).dtype, key
+        assert torch.equal(got.get(key), expected.get(key)), key
 
 
 def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
@@ -56,7 +85,7 @@ def test_envs_without_a_mujoco_model_are_left_alone():
 def test_a_worker_shares_its_model_unless_told_not_to(tmp_path):
     def models(share: bool) -> int:
         env = make_env("HalfCheetah-v5", 3, WorkerSpec(0, tmp_path, share_model=share))
-        vector = env.base_env._env  # TorchRL's GymWrapper → our VectorEnvGuard → SyncVectorEnv
+        vector = env._env  # our ReturnGymWrapper → VectorEnvGuard → SyncVectorEnv
         return len({id(sim.unwrapped.model) for sim in vector.env.envs})
 
     assert models(True) == 1
