@@ -15,6 +15,7 @@ import torch
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Unbounded
+from torchrl.data.utils import torch_to_numpy_dtype_dict
 from torchrl.envs import EnvBase, GymWrapper, InitTracker, TransformedEnv
 
 from collectors.guard import EnvGuard, VectorEnvGuard, described, die_with_parent
@@ -115,7 +116,7 @@ class ReturnGymWrapper(GymWrapper):
         observation = self.observation_spec["observation"]
         if observation.dtype == torch.float64:
             self.observation_spec["observation"] = observation = observation.to(torch.float32)
-        self._observation_dtype = torch.empty((), dtype=observation.dtype).numpy().dtype
+        self._observation_dtype = torch_to_numpy_dtype_dict[observation.dtype]
         self.observation_spec["episode_reward"] = Unbounded(shape=(*self.batch_size, 1), device=self.device)
         self._return = torch.zeros(*self.batch_size, 1, device=self.device)
 
