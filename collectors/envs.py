@@ -108,7 +108,9 @@ class ReturnGymWrapper(GymWrapper):
     off the buffer. Both are done inside one ``_step``: as transforms, the ``TransformedEnv``
     around the env cloned and completed the step's TensorDict once more, a tenth of a worker's
     rollout at 16 envs (``docs/performance.md``). The step reads the outputs of a flat Box
-    env directly (``inspect_env`` accepts no other), without TorchRL's info readers or frame skip.
+    env directly (``inspect_env`` accepts no other); with an info reader or a frame skip it
+    takes TorchRL's own step. The running return is the env's state, as the gymnasium env's
+    is: a step continues the env's latest episode, whatever "episode_reward" its input holds.
     """
 
     def _make_specs(self, env: gym.Env, batch_size=None) -> None:
@@ -118,9 +120,14 @@ class ReturnGymWrapper(GymWrapper):
             self.observation_spec["observation"] = observation = observation.to(torch.float32)
         self._observation_dtype = torch_to_numpy_dtype_dict[observation.dtype]
         self.observation_spec["episode_reward"] = Unbounded(shape=(*self.batch_size, 1), device=self.device)
-        self._return = torch.zeros(*self.batch_size, 1, device=self.device)
+        self._return = torch.zeros(*self.batch_size, 1)  # on the CPU, with the gymnasium env's outputs
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.info_dict_reader or self.wrapper_frame_skip > 1:
+            out = super()._step(tensordict)
+            self._return = self._return + out.get("reward").cpu()
+            out.set("observation", out.get("observation").to(self.observation_spec["observation"].dtype))
+            return out.set("episode_reward", self._return)
         action = self.read_action(tensordict.get("action"))
         obs, reward, terminated, truncated, _ = self._env.step(action)
         shape = self._return.shape
@@ -136,7 +143,8 @@ class ReturnGymWrapper(GymWrapper):
             "done": terminated | truncated,
             "episode_reward": self._return,
         }
-        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
+        out = TensorDict._new_unsafe(out, batch_size=self.batch_size)
+        return out if self.device is None else out.to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         reset = None if tensordict is None else tensordict.get("_reset", None)
@@ -144,7 +152,7 @@ class ReturnGymWrapper(GymWrapper):
         if reset is None:
             self._return = torch.zeros_like(self._return)
         else:
-            self._return = self._return.masked_fill(reset.reshape(self._return.shape), 0.0)
+            self._return = self._return.masked_fill(reset.reshape(self._return.shape).cpu(), 0.0)
         out.set("observation", out.get("observation").to(self.observation_spec["observation"].dtype))
         return out.set("episode_reward", self._return)
 

@@ -13,9 +13,9 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from torchrl.envs import Compose, DoubleToFloat, GymWrapper, RewardSum, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, GymWrapper, RewardSum, TransformedEnv, default_info_dict_reader
 
-from collectors.envs import WorkerSpec, make_env, share_mujoco_model
+from collectors.envs import ReturnGymWrapper, WorkerSpec, make_env, share_mujoco_model
 from collectors.mujoco_log import gym_make
 
 
@@ -42,6 +42,22 @@ def test_an_env_steps_as_torchrls_wrapper_with_its_cast_and_return_transforms(en
     for key in expected.keys(True, True):
         assert got.get(key).dtype == expected.get(key).dtype, key
         assert torch.equal(got.get(key), expected.get(key)), key
+
+
+def test_an_info_reader_and_a_frame_skip_still_work():
+    """GymWrapper's info readers and frame skip, which the direct step does not read, take
+    TorchRL's own step, with the cast and the running return on top."""
+    env = make_env("HalfCheetah-v5")
+    env.set_info_dict_reader(default_info_dict_reader(["x_position"]))
+    rollout = env.rollout(5)
+    assert rollout["next", "x_position"].shape == (5,)
+    assert rollout["next", "observation"].dtype == torch.float32
+    assert torch.allclose(rollout["next", "episode_reward"], rollout["next", "reward"].cumsum(0))
+
+    skipping = ReturnGymWrapper(gym_make("Pendulum-v1"), frame_skip=3)
+    rollout = skipping.rollout(2)
+    assert skipping._env._elapsed_steps == 6  # the TimeLimit wrapper's count of gymnasium steps
+    assert torch.allclose(rollout["next", "episode_reward"], rollout["next", "reward"].cumsum(0))
 
 
 def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
