@@ -8,7 +8,9 @@
    For k workers, k raw simulators stepping at once give the machine's own ceiling.
 3. ``learner``: updates/s through the real ``Learner.update`` (loss, one backward, fused Adam,
    SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
-   in interleaved rounds (the median round is reported, so that a noisy machine biases none).
+   in interleaved rounds (the median round is reported, so that a noisy machine biases none);
+   beside it, each algo's matmul floor: its update's matmuls replayed alone, the rate no
+   update on this machine's threads can pass.
 4. ``end_to_end``: a real SAC training at UTD 1: frames/s and updates/s, against (3) and against
    the learner alone right after it on the run's threads, with the
    weight-push latency (publish → every worker's acknowledgment) and the policy lag under load,
@@ -35,6 +37,7 @@ from pathlib import Path
 import torch
 import torchrl.objectives as trl
 from tensordict import TensorDict
+from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
@@ -133,6 +136,82 @@ def bench_learners(
         LearnerResult(algo, impl, compiled, b, str(device), statistics.median(times), times)
         for (algo, impl, compiled, b), (_, _, times) in runs.items()
     ]
+
+
+_MATMULS = {torch.ops.aten.mm.default: 0, torch.ops.aten.addmm.default: 1, torch.ops.aten.bmm.default: 0,
+             torch.ops.aten.baddbmm.default: 1}  # op: the index of its first factor
+
+
+class _RecordMatmuls(TorchDispatchMode):
+    """Runs every op; keeps each matmul's op and arguments (tensors as fresh ones of the same
+    shape and strides), to replay them alone."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: list[tuple] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in _MATMULS:
+            fresh = [_like(a) if isinstance(a, torch.Tensor) else a for a in args]
+            self.calls.append((func, fresh, kwargs or {}))
+        return func(*args, **(kwargs or {}))
+
+
+def _like(tensor: torch.Tensor) -> torch.Tensor:
+    """Random values in a tensor of ``tensor``'s shape and strides (an expanded input stays one)."""
+    span = 1 + sum((n - 1) * st for n, st in zip(tensor.shape, tensor.stride()) if n > 0)
+    base = torch.randn(span, dtype=tensor.dtype, device=tensor.device)
+    return base.as_strided(tensor.shape, tensor.stride())
+
+
+def matmul_floor(algo: str, batch_size: int, device: torch.device, rounds: int = 5) -> dict:
+    """The matmuls of an eager update (forward and backward; TD3's averaged over its actor's
+    delay), and how fast they run alone on this machine at its current thread count: no update
+    runs faster than its matmuls, so their rate bounds the learner's (``docs/performance.md``)."""
+    learner = make_bench_learner(algo, "ours", False, device)
+    batch = synthetic_batch(batch_size, device)
+    for _ in range(2):  # past the first batch's checks
+        learner.update(batch)
+    cycle = getattr(learner.loss, "policy_delay", 1)  # TD3: the actor's term every policy_delay-th update
+    with _RecordMatmuls() as recorder:
+        for _ in range(cycle):
+            learner.update(batch)
+    flops = 0
+    for func, args, _ in recorder.calls:
+        a, b = args[_MATMULS[func]], args[_MATMULS[func] + 1]
+        flops += 2 * a.numel() * b.shape[-1]
+
+    def replay() -> None:
+        for func, args, kwargs in recorder.calls:
+            func(*args, **kwargs)
+
+    for _ in range(3):
+        replay()
+    times = []
+    for _ in range(rounds):
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(10):
+            replay()
+        _sync(device)
+        times.append((time.perf_counter() - start) / 10 / cycle)
+    seconds = statistics.median(times)
+    return {"algo": algo, "batch_size": batch_size, "device": str(device), "matmuls": len(recorder.calls) / cycle,
+            "gflop": flops / cycle / 1e9, "matmul_seconds": seconds, "gflop_per_s": flops / seconds / 1e9,
+            "bound_updates_per_s": 1 / seconds}
+
+
+def floor_markdown(floors: list[dict], results: list[LearnerResult]) -> str:
+    """Each algo's matmul floor beside our learner's fastest rate on the same device and batch."""
+    rows = ["The update's matmuls alone (forward and backward, replayed as bare ops on this machine's threads):",
+            "", "| algo | batch | device | matmuls | GFLOP an update | matmul rate, GFLOP/s | bound, updates/s "
+            "| ours, fastest | of the bound |", "|---|---|---|---|---|---|---|---|---|"]
+    for f in floors:
+        ours = [r.updates_per_s for r in results if (r.algo, r.impl, r.batch_size, r.device) == (f["algo"], "ours", f["batch_size"], f["device"])]
+        best = max(ours, default=float("nan"))
+        rows.append(f"| {f['algo']} | {f['batch_size']} | {f['device']} | {f['matmuls']:g} | {f['gflop']:.3f} | "
+                    f"{f['gflop_per_s']:.1f} | {f['bound_updates_per_s']:.1f} | {best:.1f} | {best / f['bound_updates_per_s']:.0%} |")
+    return "\n".join(rows)
 
 
 def bench_replay(algo: str, batch_size: int, frames: int = 100_000, rounds: int = 5, updates_per_round: int = 100) -> dict:
@@ -667,6 +746,8 @@ def _learners(args, algos: list[str], report: dict, sections: list) -> list[Lear
         results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
     report["learner"] = [asdict(r) for r in results]
     sections.append(markdown(results))
+    report["matmul_floor"] = floors = [matmul_floor(a, b, d) for d in devices for a in algos for b in batch_sizes]
+    sections.append(floor_markdown(floors, results))
     return results
 
 

@@ -5,9 +5,27 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
+from pipeline.bench import ACT_DIM, OBS_DIM, floor_markdown, matmul_floor
 from pipeline.cli import main
 from pipeline.config import compose
+
+
+def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
+    floor = matmul_floor("sac", 256, torch.device("cpu"), rounds=1)
+    hidden = 256 * 256
+    actor = OBS_DIM * 256 + hidden + 256 * 2 * ACT_DIM  # (loc, scale)
+    critic = (OBS_DIM + ACT_DIM) * 256 + hidden + 256
+    forward = 2 * actor + 6 * critic  # π(s'), π(s); two critics each on (s', a'), (s, a) and (s, ã)
+    backward = (
+        2 * (critic + hidden + 256)  # the critics on (s, a): weights, and inputs past the first layer
+        + actor + hidden + 256 * 2 * ACT_DIM  # the actor: weights, and inputs past the first layer
+        + 2 * critic  # the critics in the actor's term: inputs only, down to ã
+    )
+    assert floor["gflop"] == pytest.approx(2 * 256 * (forward + backward) / 1e9, rel=1e-12)
+    assert floor["matmuls"] == 28 and floor["bound_updates_per_s"] > 0
+    assert "| sac | 256 | cpu | 28 | 0.582 |" in floor_markdown([floor], [])
 
 
 @pytest.mark.slow
@@ -25,6 +43,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 and 0 < r["cpu_efficiency"] for r in report["collection"])
     assert all(r["concurrent_simulator_steps_per_s"] > 1000 and r["efficiency_vs_concurrent"] > 0 for r in report["collection"])
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
+    assert [(f["algo"], f["batch_size"]) for f in report["matmul_floor"]] == [("sac", 256)]
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9
     assert (e2e["workers"], e2e["envs_per_worker"], e2e["frames_per_batch"], e2e["frames"]) == (
