@@ -164,53 +164,60 @@ def _like(tensor: torch.Tensor) -> torch.Tensor:
     return base.as_strided(tensor.shape, tensor.stride())
 
 
-def matmul_floor(algo: str, batch_size: int, device: torch.device, rounds: int = 5) -> dict:
+def matmul_floor(algo: str, batch_size: int, device: torch.device, compiled: bool, rounds: int = 5) -> dict:
     """The matmuls of an eager update (forward and backward; TD3's averaged over its actor's
-    delay), and how fast they run alone on this machine at its current thread count: no update
-    runs faster than its matmuls, so their rate bounds the learner's (``docs/performance.md``)."""
-    learner = make_bench_learner(algo, "ours", False, device)
+    delay), replayed alone on this machine's threads, in rounds interleaved with our learner's
+    updates: no update runs faster than its matmuls, so their rate bounds the learner's, and
+    timing the two back to back keeps the machine's drift out of the ratio
+    (``docs/performance.md``)."""
     batch = synthetic_batch(batch_size, device)
+    learner = make_bench_learner(algo, "ours", False, device)
     for _ in range(2):  # past the first batch's checks
         learner.update(batch)
     cycle = getattr(learner.loss, "policy_delay", 1)  # TD3: the actor's term every policy_delay-th update
     with _RecordMatmuls() as recorder:
         for _ in range(cycle):
             learner.update(batch)
-    flops = 0
-    for func, args, _ in recorder.calls:
-        a, b = args[_MATMULS[func]], args[_MATMULS[func] + 1]
-        flops += 2 * a.numel() * b.shape[-1]
+    flops = sum(2 * args[_MATMULS[func]].numel() * args[_MATMULS[func] + 1].shape[-1] for func, args, _ in recorder.calls)
 
     def replay() -> None:
         for func, args, kwargs in recorder.calls:
             func(*args, **kwargs)
 
-    for _ in range(3):
+    ours = make_bench_learner(algo, "ours", compiled, device) if compiled else learner
+
+    def updates() -> None:
+        for _ in range(cycle):
+            ours.update(batch)
+
+    for _ in range(10 if compiled else 3):  # warm-up (and compilation)
         replay()
-    times = []
+        updates()
+    matmuls, whole = [], []
     for _ in range(rounds):
-        _sync(device)
-        start = time.perf_counter()
-        for _ in range(10):
-            replay()
-        _sync(device)
-        times.append((time.perf_counter() - start) / 10 / cycle)
-    seconds = statistics.median(times)
-    return {"algo": algo, "batch_size": batch_size, "device": str(device), "matmuls": len(recorder.calls) / cycle,
-            "gflop": flops / cycle / 1e9, "matmul_seconds": seconds, "gflop_per_s": flops / seconds / 1e9,
-            "bound_updates_per_s": 1 / seconds}
+        for work, times in ((replay, matmuls), (updates, whole)):
+            _sync(device)
+            start = time.perf_counter()
+            for _ in range(10):
+                work()
+            _sync(device)
+            times.append((time.perf_counter() - start) / 10 / cycle)
+    seconds = statistics.median(matmuls)
+    return {"algo": algo, "batch_size": batch_size, "device": str(device), "compiled": compiled,
+            "matmuls": len(recorder.calls) / cycle, "gflop": flops / cycle / 1e9, "matmul_seconds": seconds,
+            "gflop_per_s": flops / cycle / seconds / 1e9, "bound_updates_per_s": 1 / seconds,
+            "updates_per_s": 1 / statistics.median(whole),
+            "fraction_of_bound": statistics.median(m / w for m, w in zip(matmuls, whole))}
 
 
-def floor_markdown(floors: list[dict], results: list[LearnerResult]) -> str:
-    """Each algo's matmul floor beside our learner's fastest rate on the same device and batch."""
-    rows = ["The update's matmuls alone (forward and backward, replayed as bare ops on this machine's threads):",
-            "", "| algo | batch | device | matmuls | GFLOP an update | matmul rate, GFLOP/s | bound, updates/s "
-            "| ours, fastest | of the bound |", "|---|---|---|---|---|---|---|---|---|"]
-    for f in floors:
-        ours = [r.updates_per_s for r in results if (r.algo, r.impl, r.batch_size, r.device) == (f["algo"], "ours", f["batch_size"], f["device"])]
-        best = max(ours, default=float("nan"))
-        rows.append(f"| {f['algo']} | {f['batch_size']} | {f['device']} | {f['matmuls']:g} | {f['gflop']:.3f} | "
-                    f"{f['gflop_per_s']:.1f} | {f['bound_updates_per_s']:.1f} | {best:.1f} | {best / f['bound_updates_per_s']:.0%} |")
+def floor_markdown(floors: list[dict]) -> str:
+    rows = ["The update's matmuls alone (forward and backward, replayed as bare ops on this machine's threads), "
+            "in rounds interleaved with our learner's:", "",
+            "| algo | batch | device | matmuls | GFLOP an update | matmul rate, GFLOP/s | bound, updates/s "
+            "| ours | compiled | of the bound |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows += [f"| {f['algo']} | {f['batch_size']} | {f['device']} | {f['matmuls']:g} | {f['gflop']:.3f} | "
+             f"{f['gflop_per_s']:.1f} | {f['bound_updates_per_s']:.1f} | {f['updates_per_s']:.1f} | {f['compiled']} | "
+             f"{f['fraction_of_bound']:.0%} |" for f in floors]
     return "\n".join(rows)
 
 
@@ -746,8 +753,8 @@ def _learners(args, algos: list[str], report: dict, sections: list) -> list[Lear
         results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
     report["learner"] = [asdict(r) for r in results]
     sections.append(markdown(results))
-    report["matmul_floor"] = floors = [matmul_floor(a, b, d) for d in devices for a in algos for b in batch_sizes]
-    sections.append(floor_markdown(floors, results))
+    report["matmul_floor"] = floors = [matmul_floor(a, b, d, compiled[-1]) for d in devices for a in algos for b in batch_sizes]
+    sections.append(floor_markdown(floors))
     return results
 
 

@@ -13,7 +13,7 @@ from pipeline.config import compose
 
 
 def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
-    floor = matmul_floor("sac", 256, torch.device("cpu"), rounds=1)
+    floor = matmul_floor("sac", 256, torch.device("cpu"), compiled=False, rounds=1)
     hidden = 256 * 256
     actor = OBS_DIM * 256 + hidden + 256 * 2 * ACT_DIM  # (loc, scale)
     critic = (OBS_DIM + ACT_DIM) * 256 + hidden + 256
@@ -24,8 +24,8 @@ def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
         + 2 * critic  # the critics in the actor's term: inputs only, down to ã
     )
     assert floor["gflop"] == pytest.approx(2 * 256 * (forward + backward) / 1e9, rel=1e-12)
-    assert floor["matmuls"] == 28 and floor["bound_updates_per_s"] > 0
-    assert "| sac | 256 | cpu | 28 | 0.582 |" in floor_markdown([floor], [])
+    assert floor["matmuls"] == 28 and floor["bound_updates_per_s"] > 0 and floor["updates_per_s"] > 0
+    assert 0 < floor["fraction_of_bound"] and "| sac | 256 | cpu | 28 | 0.582 |" in floor_markdown([floor])
 
 
 @pytest.mark.slow
