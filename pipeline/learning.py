@@ -163,6 +163,10 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
+def _seed_count(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def _valid_seeds(seeds) -> bool:
     return (isinstance(seeds, list) and bool(seeds) and len(set(seeds)) == len(seeds)
             and all(type(seed) is int and 0 <= seed < 2**31 for seed in seeds))
@@ -359,7 +363,7 @@ def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
             curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
             if curves:
                 steps, per_seed = seed_curves(curves)
-                (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({len(curves)} seeds)")
+                (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({_seed_count(len(curves))})")
                 ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.15)
         ax.set_title(f"{env}, {algo}")
         _frames_axis(ax)
@@ -412,7 +416,7 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         if not curves:
             continue
         steps, per_seed = seed_curves(curves)
-        (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({len(curves)} seeds)")
+        (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({_seed_count(len(curves))})")
         ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.2)
         target = spec["targets"].get(algo)
         if target is not None:
