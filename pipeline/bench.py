@@ -753,7 +753,8 @@ def _learners(args, algos: list[str], report: dict, sections: list) -> list[Lear
         results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)
     report["learner"] = [asdict(r) for r in results]
     sections.append(markdown(results))
-    report["matmul_floor"] = floors = [matmul_floor(a, b, d, compiled[-1]) for d in devices for a in algos for b in batch_sizes]
+    report["matmul_floor"] = floors = [matmul_floor(a, b, d, compiled[-1], rounds=3 if args.quick else 5)
+                                       for d in devices for a in algos for b in batch_sizes]
     sections.append(floor_markdown(floors))
     return results
 
