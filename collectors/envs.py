@@ -126,8 +126,7 @@ class ReturnGymWrapper(GymWrapper):
         if self.info_dict_reader or self.wrapper_frame_skip > 1:
             out = super()._step(tensordict)
             self._return = self._return + out.get("reward").cpu()
-            out.set("observation", out.get("observation").to(self.observation_spec["observation"].dtype))
-            return out.set("episode_reward", self._return)
+            return self._with_cast_and_return(out)
         action = self.read_action(tensordict.get("action"))
         obs, reward, terminated, truncated, _ = self._env.step(action)
         shape = self._return.shape
@@ -153,6 +152,10 @@ class ReturnGymWrapper(GymWrapper):
             self._return = torch.zeros_like(self._return)
         else:
             self._return = self._return.masked_fill(reset.reshape(self._return.shape).cpu(), 0.0)
+        return self._with_cast_and_return(out)
+
+    def _with_cast_and_return(self, out: TensorDictBase) -> TensorDictBase:
+        """TorchRL's own step or reset output, with the observation cast and the running return."""
         out.set("observation", out.get("observation").to(self.observation_spec["observation"].dtype))
         return out.set("episode_reward", self._return)
 
