@@ -138,7 +138,8 @@ class TrainConfig:
     loss_kwargs: dict = doc("keyword arguments for the custom loss class", factory=dict)
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
     compile: Optional[bool] = doc(
-        "torch.compile the loss forward; null: on a CPU learner when the run has 20,000 updates or more", None
+        "torch.compile the update (on a CPU, the loss and its gradients as one graph; on a GPU, the loss forward); "
+        "null: on a CPU learner when the run has 20,000 updates or more", None
     )
     cuda_graphs: bool = doc(
         "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "

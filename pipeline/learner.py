@@ -80,7 +80,8 @@ class Learner:
         lr: Adam's learning rate, for every parameter.
         tau: the soft target update's θ⁻ ← (1 − τ) θ⁻ + τ θ.
         device: where the loss and its batches live.
-        compile: ``torch.compile`` the loss's forward.
+        compile: ``torch.compile`` the loss and its gradients as one graph (on a GPU, the loss's
+            forward: the one graph is measured on the CPU only).
         cuda_graphs: replay the compiled update's kernels as CUDA graphs (``compile`` and a GPU).
         fused: Adam's fused implementation.
     """
@@ -100,9 +101,10 @@ class Learner:
         self.device = device
         # A loss without target networks (TorchRL's CrossQLoss) has nothing to update.
         self.target_updater = ForeachSoftUpdate(loss, tau=tau) if has_targets(loss) else None
-        params = [p for p in loss.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(params, lr=lr, fused=fused)
-        self.forward = loss
+        self.params = [p for p in loss.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, fused=fused)
+        self._forward = loss
+        self._step = self._loss_and_grads
         if compile:
             # TorchRL wraps every loss's forward in one function, and dynamo keeps 8 compiled
             # versions of a function: a process that compiled more losses (the bench, 12; a
@@ -115,7 +117,14 @@ class Learner:
             options = {"fallback_random": cpu, "cpp_wrapper": cpu}
             if cuda_graphs:  # the forward's and the backward's kernels replayed as CUDA graphs
                 options["triton.cudagraphs"] = True
-            self.forward = torch.compile(loss, options=options)
+            if cpu:
+                # On the CPU the loss and its gradients compile into one graph (dynamo traces
+                # ``autograd.grad`` only when asked to): no autograd engine between a forward
+                # and a backward graph, and Inductor fuses across them (docs/performance.md).
+                torch._dynamo.config.trace_autograd_ops = True
+                self._step = torch.compile(self._loss_and_grads, options=options)
+            else:
+                self._forward = torch.compile(loss, options=options)
         self.cuda_graphs = compile and cuda_graphs
         self.updates = 0
         self.version = 0
@@ -129,16 +138,23 @@ class Learner:
             self._check_isolation(batch)
         if self.cuda_graphs:  # the last update's outputs, read already, may be overwritten
             torch.compiler.cudagraph_mark_step_begin()
-        out = self.forward(batch)
-        terms = {k: v for k, v in out.items() if k.startswith("loss_")}
-        self.optimizer.zero_grad(set_to_none=True)
-        sum(terms.values()).backward()
+        out, grads = self._step(batch)
+        for p, grad in zip(self.params, grads):
+            p.grad = grad  # None where the term is absent this step: Adam skips that parameter
         self.optimizer.step()
-        self._actor_term_seen |= "loss_actor" in terms
-        if self.target_updater is not None and ("loss_actor" in terms or not self._actor_term_seen):
+        actor_stepped = "loss_actor" in out.keys()
+        self._actor_term_seen |= actor_stepped
+        if self.target_updater is not None and (actor_stepped or not self._actor_term_seen):
             self.target_updater.step()
         self.updates += 1
-        return out.detach().select(*[k for k, v in out.items() if v.numel() == 1])
+        return out.select(*[k for k, v in out.items() if v.numel() == 1])
+
+    def _loss_and_grads(self, batch: TensorDictBase) -> tuple[TensorDict, tuple[torch.Tensor | None, ...]]:
+        """The loss's detached outputs, and the gradient of the sum of its ``loss_*`` terms for
+        each parameter (None for a parameter no term reached)."""
+        out = self._forward(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        return out.detach(), torch.autograd.grad(total, self.params, allow_unused=True)
 
     def _check_isolation(self, batch: TensorDictBase) -> None:
         """Warn when two loss terms send gradients into the same parameter (summing would mix them)."""
