@@ -87,11 +87,7 @@ class LinearChain:
         fresh = False  # x was allocated by the previous matmul, so a ReLU may overwrite it
         for layer in self.weights(params):
             if not isinstance(layer, tuple):
-                relu = type(layer) is nn.ReLU
-                if relu and detach and torch.compiler.is_compiling():
-                    x = compiled_relu(x)
-                else:
-                    x = torch.relu_(x) if relu and fresh else layer(x)
+                x = torch.relu_(x) if type(layer) is nn.ReLU and fresh else layer(x)
                 fresh = False
                 continue
             fresh = True
@@ -105,42 +101,6 @@ class LinearChain:
                 x, stacked = x.mT.expand(weight.shape[0], *x.shape[-1:], x.shape[-2]), True
             x = weight @ x if bias is None else torch.baddbmm(bias.unsqueeze(-1), weight, x)
         return x.mT if stacked else x
-
-
-@torch.library.custom_op("offpolicy::relu", mutates_args=())
-def compiled_relu(x: Tensor) -> Tensor:
-    """ReLU as an op that Inductor calls rather than generates, with an opaque backward, for
-    the chains with frozen weights (``detach``: the critics in the actor term).
-
-    Inductor (torch 2.14, CPU) saves the mask (h ≤ 0) of a ReLU whose output no weight
-    gradient needs as a bool tensor, through a slow generated float → bool store. Opaque, the
-    output itself is saved and the mask never stored. Where the weights train, the output is
-    saved anyway and Inductor's own ReLU is cheaper than a Python op's dispatch, so this op
-    serves the frozen chains only (``docs/design.md``, *The matmul path*).
-    """
-    return torch.relu(x)
-
-
-@compiled_relu.register_fake
-def _(x: Tensor) -> Tensor:
-    return torch.empty_like(x)
-
-
-@torch.library.custom_op("offpolicy::relu_backward", mutates_args=())
-def _relu_backward(grad: Tensor, out: Tensor) -> Tensor:
-    return torch.ops.aten.threshold_backward(grad, out, 0)
-
-
-@_relu_backward.register_fake
-def _(grad: Tensor, out: Tensor) -> Tensor:
-    return torch.empty_like(grad)
-
-
-def _save_output(ctx, inputs, output) -> None:
-    ctx.save_for_backward(output)
-
-
-compiled_relu.register_autograd(lambda ctx, grad: _relu_backward(grad, ctx.saved_tensors[0]), setup_context=_save_output)
 
 
 def _flatten(module: nn.Module, prefix: tuple[str, ...]) -> list[tuple[str, ...] | nn.Module] | None:

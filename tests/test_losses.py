@@ -1019,10 +1019,10 @@ def test_learner_target_updates_act_on_the_restored_weights():
         torch.testing.assert_close(loss.target_qvalue_network_params.get(key), expected)
 
 
-@pytest.mark.parametrize("kind", ["sac", "td3"])
+@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg"])
 def test_compiled_learner_takes_the_eager_steps(kind):
-    """``compile=true`` trains the same: the compiled ReLU (an op Inductor calls, not generates)
-    has ReLU's gradient, the compiled loss draws its noise from the eager generator, and it
+    """``compile=true`` trains the same: the loss and its gradients as one graph take the eager
+    gradients, the compiled loss draws its noise from the eager generator, and it
     writes the same td_error into the batch, for prioritized replay."""
     from pipeline.learner import Learner
 
