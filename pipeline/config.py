@@ -130,7 +130,7 @@ class TrainConfig:
     utd_ratio: float = doc("updates per collected frame, held by the rate limiter", 1.0)
     publish_every: int = doc("updates between two weight publications to the workers", 100)
     eval_every: int = doc("frames between two deterministic evaluations", 3_000)
-    eval_episodes: int = doc("episodes per evaluation", 5)
+    eval_episodes: int = doc("episodes per evaluation, run side by side in one vector env", 5)
     checkpoint_every: int = doc("frames between two checkpoints (one is always written at the end)", 10_000)
     run_dir: str = doc("output folder; empty means runs/<algo>-<env>-<time>", "")
     resume: str = doc("a run folder to continue from its latest checkpoint", "")

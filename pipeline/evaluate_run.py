@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 from collectors.envs import inspect_env, make_env
-from pipeline.builder import make_learner, make_loss
+from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, UnsafeCheckpoint
 from pipeline.config import compose
 from pipeline.evaluation import evaluate
@@ -31,11 +30,9 @@ def evaluate_run(run_dir: Path, episodes: int | None = None, imports: tuple[str,
     info = inspect_env(cfg.env)
     learner = make_learner(cfg, make_loss(cfg, info))
     learner.load_state_dict(checkpoint.state["learner"])
-    actor = copy.deepcopy(learner.loss.actor_network).cpu()
-    learner.load_actor(actor)
-    env = make_env(cfg.env)
-    env.set_seed(cfg.seed + 20_000)
     n = episodes or cfg.eval_episodes
-    mean, std = evaluate(actor, env, n, info.max_episode_steps or 1000)
+    env = make_env(cfg.env, n)
+    env.set_seed(cfg.seed + 20_000)
+    mean, std = evaluate(make_worker_policy(cfg, info, learner), env, info.max_episode_steps or 1000)
     env.close()
     return mean, std, n, checkpoint.path

@@ -10,13 +10,28 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
-def evaluate(actor: TensorDictModuleBase, env: EnvBase, episodes: int, max_steps: int) -> tuple[float, float]:
-    """Mean and std of the undiscounted return over ``episodes`` full episodes."""
-    returns = []
+def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int) -> tuple[float, float]:
+    """Mean and std of the undiscounted return of the first episode of each of ``env``'s envs.
+
+    The episodes run side by side in one vector env (``make_env(env_id, episodes)``): one policy
+    call a step for all of them, where one episode after another paid TorchRL's step and the
+    policy's call for each env step. An env whose episode ended is reset and stepped on (a
+    gymnasium vector env steps all its envs) until every env has ended one episode, or
+    ``max_steps``; only the first episode counts. TorchRL's ``rollout`` either stops at the first
+    env's end or runs all ``max_steps``, hence the loop.
+    """
+    envs = max(env.batch_size.numel(), 1)
+    returns = torch.zeros(envs)
+    running = torch.ones(envs, dtype=torch.bool)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            rollout = env.rollout(max_steps, actor, break_when_any_done=True)
-            returns.append(float(rollout.get(("next", "reward")).sum()))
-    mean = sum(returns) / len(returns)
-    std = math.sqrt(sum((r - mean) ** 2 for r in returns) / len(returns))
+        td = env.reset()
+        for _ in range(max_steps):
+            td, td_next = env.step_and_maybe_reset(policy(td))
+            returns += td.get(("next", "reward")).reshape(envs) * running
+            running &= ~td.get(("next", "done")).reshape(envs)
+            if not running.any():
+                break
+            td = td_next
+    mean = float(returns.mean())
+    std = math.sqrt(float(((returns - mean) ** 2).mean()))
     return mean, std

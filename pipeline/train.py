@@ -169,8 +169,8 @@ class TrainingRun:
             workers=cfg.collector.workers, frames_per_batch=cfg.collector.frames_per_batch,
             frames=self.progress.frames, updates=self.learner.updates,
         )
-        self.eval_actor = copy.deepcopy(self.policy.module[0])
-        self.eval_env = make_env(cfg.env)
+        self.eval_policy = copy.deepcopy(self.policy)
+        self.eval_env = make_env(cfg.env, cfg.eval_episodes)
         self.eval_env.set_seed(cfg.seed + 10_000)
         self.logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
         self.fault_dir = run_dir / "faults"
@@ -410,8 +410,8 @@ class TrainingRun:
 
     def _evaluate(self) -> None:
         progress = self.progress
-        self.learner.load_actor(self.eval_actor)
-        mean, std = evaluate(self.eval_actor, self.eval_env, self.cfg.eval_episodes, self.info.max_episode_steps or 1000)
+        self.learner.load_actor(self.eval_policy.module[0])
+        mean, std = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000)
         progress.eval_return_mean, progress.eval_return_std = mean, std
         progress.last_eval_frames = progress.frames
         self.logger.log_scalar("eval/return_mean", mean, step=progress.frames)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from torchrl.envs import Compose, DoubleToFloat, GymWrapper, RewardSum, TransformedEnv, default_info_dict_reader
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from collectors.envs import ReturnGymWrapper, WorkerSpec, make_env, share_mujoco_model
 from collectors.mujoco_log import gym_make
@@ -140,3 +141,28 @@ def test_a_mujoco_warning_handler_the_user_set_stays():
         assert mujoco.get_mju_user_warning() is mine
     finally:
         mujoco.set_mju_user_warning(previous)
+
+
+def test_an_evaluation_side_by_side_counts_each_envs_first_episode():
+    """The episodes of an evaluation run side by side in one vector env: each return is that of
+    the same episode run alone (Hopper's episodes end at different steps, and an env that ended
+    is reset and stepped on), and no second episode is counted."""
+    from collectors.exploration import exploration_policy
+    from losses.networks import make_tanh_normal_actor
+    from pipeline.evaluation import evaluate
+
+    torch.manual_seed(0)
+    env = make_env("Hopper-v5", 3)
+    policy = exploration_policy(make_tanh_normal_actor(11, env.action_spec_unbatched, 32), env.action_spec_unbatched, True)
+    env.set_seed(7)
+    mean, std = evaluate(policy, env, 1000)
+    alone = []
+    for seed in (7, 8, 9):  # a vector env seeded s seeds its envs s, s + 1, ...
+        single = make_env("Hopper-v5")
+        single.set_seed(seed)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = single.rollout(1000, policy, break_when_any_done=True)
+        alone.append(float(rollout.get(("next", "reward")).sum()))
+        assert rollout.shape[-1] < 1000  # it ended early: the vector env stepped past its end
+    assert mean == pytest.approx(float(np.mean(alone)), rel=1e-5)
+    assert std == pytest.approx(float(np.std(alone)), rel=1e-4)
