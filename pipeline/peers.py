@@ -49,6 +49,8 @@ except ImportError as err:
 model = SAC("MlpPolicy", env_id, learning_starts=starts, batch_size=256, train_freq=1, gradient_steps=1,
             learning_rate=3e-4, policy_kwargs={"net_arch": [256, 256]}, seed=0, verbose=0,
             **({} if library == "sbx" else {"device": "cpu"}))
+from stable_baselines3.common.logger import Logger  # SBX's too: its default leaves a folder in /tmp
+model.set_logger(Logger(folder=None, output_formats=[]))
 model.learn(starts + steps // 2)  # random frames, then updates (and SBX's compilation)
 start = time.perf_counter()
 model.learn(steps, reset_num_timesteps=False)

@@ -24,6 +24,18 @@ def test_a_library_not_installed_is_skipped_with_how_to_install_it(library, modu
     assert "pip install 'offpolicy[bench,sbx]'" in peers.stable_baselines(library, "Pendulum-v1", 100)["skipped"]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("library, module", [("sb3", "stable_baselines3"), ("sbx", "sbx")])
+def test_a_peer_is_timed_and_leaves_no_log_folder(library, module, tmp_path, monkeypatch):
+    """Stable-Baselines' default logger makes a folder under the temp dir at every ``learn``."""
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"{module} is not installed here")
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    row = peers.stable_baselines(library, "Pendulum-v1", 100)
+    assert row.get("updates_per_s", 0) > 0, row
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")]  # the logger's folder name
+
+
 def test_the_table_gives_each_ratio_against_its_target():
     report = {"env": "HalfCheetah-v5",
               "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
