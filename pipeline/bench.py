@@ -46,7 +46,7 @@ from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
 from pipeline.learner import Learner, build_loss
-from pipeline.peers import bench_peers
+from pipeline.peers import bench_peers, stable_baselines
 from pipeline.peers import markdown as peers_markdown
 from pipeline.simulator import simulate, simulate_together
 
@@ -639,19 +639,9 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def bench_sb3(env_id: str, steps: int) -> float | None:
-    """Stable-Baselines3 SAC env steps/s at one update per step (same sizes), when installed."""
-    try:
-        from stable_baselines3 import SAC
-        from stable_baselines3.common.logger import Logger
-    except ImportError:
-        return None
-    model = SAC("MlpPolicy", env_id, learning_starts=256, batch_size=256, train_freq=1, gradient_steps=1,
-                policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=0, verbose=0)
-    model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves a folder in /tmp per learn()
-    model.learn(512)  # warm-up: past learning_starts, updates running
-    start = time.perf_counter()
-    model.learn(steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - start)
+    """Stable-Baselines3 SAC updates/s at one update per step (same sizes), timed as the peers
+    part times it; None when it is not installed."""
+    return stable_baselines("sb3", env_id, steps).get("updates_per_s")
 
 
 def collection_markdown(simulator: float, results: list[CollectionResult]) -> str:

@@ -20,7 +20,7 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int) -> tupl
     ``max_steps``; only the first episode counts. TorchRL's ``rollout`` either stops at the first
     env's end or runs all ``max_steps``, hence the loop.
     """
-    envs = max(env.batch_size.numel(), 1)
+    envs = env.batch_size.numel()  # 1 for a single env's empty batch size
     returns = torch.zeros(envs)
     running = torch.ones(envs, dtype=torch.bool)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
