@@ -829,8 +829,8 @@ def _under_load_part(args, report: dict, sections: list) -> None:
 
 
 def _peers_part(args, report: dict, sections: list) -> None:
-    """Stable-Baselines3, SBX, TorchRL's sota script and ours, one after the other."""
-    report["peers"] = peers = bench_peers(args.env, args.peer_steps, args.peer_frames, args.sota_sac)
+    """Stable-Baselines3, SBX, TorchRL's sota script and ours, one after the other, in rounds."""
+    report["peers"] = peers = bench_peers(args.env, args.peer_steps, args.peer_frames, args.sota_sac, args.peer_rounds)
     sections.append(peers_markdown(peers))
 
 
@@ -876,6 +876,8 @@ def main(argv: list[str]) -> int:
                              "pays its start-up over more frames")
     parser.add_argument("--peer-steps", type=positive_int, default=2000,
                         help="the peers part: updates each peer is timed over (TorchRL's script: the difference of its two runs)")
+    parser.add_argument("--peer-rounds", type=positive_int, default=1,
+                        help="the peers part: rounds of every peer and ours; each ratio is the median of the rounds' own")
     parser.add_argument("--peer-frames", type=positive_int, default=24_000,
                         help="the peers part: frames of our run with the defaults (its steady rate is between the quarter marks)")
     parser.add_argument("--sota-sac", default=None,

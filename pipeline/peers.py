@@ -14,13 +14,17 @@ timed after learning starts, as its loop allows:
 - ours: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
   (between its quarter marks).
 
-A peer that is not installed, or not given, is skipped with its reason.
+A peer that is not installed, or not given, is skipped with its reason. A virtual machine's speed
+drifts by a tenth or more within minutes, which one run after another reads as a ratio: with
+``rounds`` > 1 every peer and ours run once a round, ours last in even rounds and first in odd
+ones, and each ratio is the median of the rounds' own ratios.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -124,24 +128,48 @@ TARGETS = {"sbx": 1.25, "sb3": 2.0, "torchrl_sota": 3.0}
 NAMES = {"sbx": "SBX (JAX)", "sb3": "Stable-Baselines3", "torchrl_sota": "TorchRL sota-implementations/sac/sac.py"}
 
 
-def bench_peers(env_id: str, steps: int, frames: int, sota_folder: str | None) -> dict:
-    """Every peer, then ours; the ratios of ours to each."""
-    report = {
-        "env": env_id,
-        "sb3": stable_baselines("sb3", env_id, steps),
-        "sbx": stable_baselines("sbx", env_id, steps),
-        "torchrl_sota": torchrl_sota(sota_folder, env_id, steps),
-        "ours": ours(env_id, frames),
+def bench_peers(env_id: str, steps: int, frames: int, sota_folder: str | None, rounds: int = 1) -> dict:
+    """Every peer and ours, ``rounds`` times; the ratios of ours to each."""
+    runs = {
+        "sb3": lambda: stable_baselines("sb3", env_id, steps),
+        "sbx": lambda: stable_baselines("sbx", env_id, steps),
+        "torchrl_sota": lambda: torchrl_sota(sota_folder, env_id, steps),
+        "ours": lambda: ours(env_id, frames),
     }
-    rate = report["ours"].get("updates_per_s")
+    order = list(runs)
+    measured = []
+    for r in range(rounds):
+        names = order if r % 2 == 0 else order[-1:] + order[:-1]  # ours first in odd rounds
+        measured.append({name: runs[name]() for name in names})
+    return combine_rounds(env_id, measured)
+
+
+def combine_rounds(env_id: str, measured: list[dict]) -> dict:
+    """One report from the rounds: each row the median of its rates, each ratio the median of the
+    rounds' own ratios (a peer skipped in a round leaves that round out)."""
+    report = {"env": env_id, "rounds": len(measured)}
+    for name in ("ours", *TARGETS):
+        rows = [m[name] for m in measured]
+        timed = [row for row in rows if "updates_per_s" in row]
+        if not timed:
+            report[name] = rows[0]
+            continue
+        report[name] = {**timed[len(timed) // 2], "updates_per_s": statistics.median(r["updates_per_s"] for r in timed)}
+        if len(measured) > 1:
+            report[name]["rounds_updates_per_s"] = [row.get("updates_per_s") for row in rows]
     for peer in TARGETS:
-        other = report[peer].get("updates_per_s")
-        report[peer]["ours_over_it"] = rate / other if rate and other else None
+        ratios = [m["ours"]["updates_per_s"] / m[peer]["updates_per_s"] for m in measured
+                  if m["ours"].get("updates_per_s") and m[peer].get("updates_per_s")]
+        report[peer]["ours_over_it"] = statistics.median(ratios) if ratios else None
+        if len(measured) > 1:
+            report[peer]["rounds_ours_over_it"] = ratios
     return report
 
 
 def markdown(report: dict) -> str:
-    rows = [f"SAC on {report['env']} at UTD 1, B=256, 256 × 256, updates/s after learning starts, one after the other:",
+    rounds = report.get("rounds", 1)
+    how = "one after the other" if rounds == 1 else f"{rounds} rounds, medians (each round's in brackets)"
+    rows = [f"SAC on {report['env']} at UTD 1, B=256, 256 × 256, updates/s after learning starts, {how}:",
             "", "| | updates/s | ours ÷ it | target |", "|---|---|---|---|"]
     ours_row = report["ours"]
     shape = (f" ({ours_row['workers']} × {ours_row['envs_per_worker']} envs, compile={str(ours_row['compile']).lower()})"
@@ -150,10 +178,15 @@ def markdown(report: dict) -> str:
     for peer, target in TARGETS.items():
         r = report[peer]
         ratio = f"{r['ours_over_it']:.2f}×" if r.get("ours_over_it") else "–"
+        if r.get("rounds_ours_over_it"):
+            ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_ours_over_it"]) + ")"
         met = "" if not r.get("ours_over_it") else " (met)" if r["ours_over_it"] >= target else " (not met)"
         rows.append(f"| {NAMES[peer]} | {_rate(r)} | {ratio} | ≥ {target}×{met} |")
     return "\n".join(rows)
 
 
 def _rate(row: dict) -> str:
-    return f"{row['updates_per_s']:.1f}" if "updates_per_s" in row else f"skipped: {row['skipped']}"
+    if "updates_per_s" not in row:
+        return f"skipped: {row['skipped']}"
+    each = row.get("rounds_updates_per_s")
+    return f"{row['updates_per_s']:.1f}" + (" (" + ", ".join("–" if x is None else f"{x:.1f}" for x in each) + ")" if each else "")

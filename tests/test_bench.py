@@ -77,6 +77,7 @@ def test_quick_bench_writes_every_part(tmp_path):
         ("bench --parts learner --json /nonexistent/bench.json", "--json"),
         ("bench --parts learner --md /nonexistent/bench.md", "--md"),
         ("bench --parts peers --sota-sac /nonexistent", "--sota-sac"),
+        ("bench --parts peers --peer-rounds 0", "--peer-rounds"),
         ("learning --envs NoSuchEnv-v0", "NoSuchEnv-v0"),
         ("learning --grid no-such-grid", "--grid"),
         ("learning --grid mujoco-suite --envs Pendulum-v1", "Pendulum-v1"),

@@ -37,17 +37,37 @@ def test_a_peer_is_timed_and_leaves_no_log_folder(library, module, tmp_path, mon
 
 
 def test_the_table_gives_each_ratio_against_its_target():
-    report = {"env": "HalfCheetah-v5",
-              "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
-              "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}
-    for peer in peers.TARGETS:
-        other = report[peer].get("updates_per_s")
-        report[peer]["ours_over_it"] = 120.0 / other if other else None
+    report = peers.combine_rounds("HalfCheetah-v5", [{
+        "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
+        "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}])
     table = peers.markdown(report)
     assert "| ours, defaults (1 × 16 envs, compile=true) | 120.0 | – | |" in table
     assert "| SBX (JAX) | 100.0 | 1.20× | ≥ 1.25× (not met) |" in table
     assert "| Stable-Baselines3 | 50.0 | 2.40× | ≥ 2.0× (met) |" in table
     assert "skipped: no folder" in table
+
+
+def test_rounds_alternate_ours_and_take_the_median_of_each_rounds_ratio(monkeypatch):
+    """The machine slows between rounds: each round's own ratio is the measure, not the ratio of
+    the medians, and ours runs last, then first, so a steady drift favours neither side."""
+    calls, rates = [], {"sbx": iter([100.0, 80.0, 90.0]), "sb3": iter([50.0, 40.0, 45.0]), "ours": iter([120.0, 90.0, 99.0])}
+    def peer(library, env_id, steps):
+        calls.append(library)
+        return {"updates_per_s": next(rates[library])}
+    def ours(env_id, frames):
+        calls.append("ours")
+        return {"updates_per_s": next(rates["ours"]), "workers": 1, "envs_per_worker": 16, "compile": True}
+    monkeypatch.setattr(peers, "stable_baselines", peer)
+    monkeypatch.setattr(peers, "ours", ours)
+    report = peers.bench_peers("HalfCheetah-v5", 100, 1000, None, rounds=3)
+    assert [c for c in calls if c in ("ours", "sbx")] == ["sbx", "ours", "ours", "sbx", "sbx", "ours"]
+    assert report["ours"]["updates_per_s"] == 99.0 and report["sbx"]["updates_per_s"] == 90.0
+    assert report["sbx"]["rounds_ours_over_it"] == [1.2, 1.125, 1.1]
+    assert report["sbx"]["ours_over_it"] == 1.125  # the ratio of the medians would say 1.10
+    assert "no --sota-sac folder" in report["torchrl_sota"]["skipped"] and report["torchrl_sota"]["ours_over_it"] is None
+    table = peers.markdown(report)
+    assert "3 rounds, medians" in table
+    assert "| SBX (JAX) | 90.0 (100.0, 80.0, 90.0) | 1.12× (1.20, 1.12, 1.10) | ≥ 1.25× (not met) |" in table
 
 
 @pytest.mark.slow
