@@ -154,7 +154,7 @@ def combine_rounds(env_id: str, measured: list[dict]) -> dict:
         if not timed:
             report[name] = rows[0]
             continue
-        report[name] = {**timed[len(timed) // 2], "updates_per_s": statistics.median(r["updates_per_s"] for r in timed)}
+        report[name] = {**timed[0], "updates_per_s": statistics.median(r["updates_per_s"] for r in timed)}
         if len(measured) > 1:
             report[name]["rounds_updates_per_s"] = [row.get("updates_per_s") for row in rows]
     for peer in TARGETS:
