@@ -4,9 +4,11 @@ At UTD 1 the learner is the bottleneck: a SAC update costs far more CPU than col
 frame it is owed from a vector env. So the collection should take as little of the learner's
 CPU as it can. Each step of a TorchRL collector has a fixed cost whatever its batch, and every
 wake-up of a worker takes a core from one of the learner's threads at an OpenMP barrier; one
-worker stepping a vector env pays that once for all its envs. 16 envs run as fast as 64 within
-the machine's drift and keep four times the steps per env in a run (docs/performance.md, "The
-default shape"). More workers help only where collection is the bottleneck, on machines with
+worker stepping a vector env pays that once for all its envs. How many envs is a question of
+learning more than of speed: an env's episode spans as many updates as the worker has envs, and
+SAC on HalfCheetah-v5 at 100k frames learned best with few of them (4 envs 5188 ± 678 over five
+seeds, 16 envs 4845 ± 421, 64 envs 4177 ± 268 over three; docs/learning.md), while 4 envs ran
+within the machine's drift of 16 (docs/performance.md, "The default shape"). More workers help only where collection is the bottleneck, on machines with
 cores to spare.
 
 Compilation pays from the updates it speeds up, and costs its time at the start: it is chosen
@@ -20,7 +22,7 @@ from __future__ import annotations
 import os
 
 #: Envs one worker steps as a vector env when ``collector.envs_per_worker=0``.
-ENVS_PER_WORKER = 16
+ENVS_PER_WORKER = 4
 #: Cores per worker when ``collector.workers=0``: one worker up to 15 cores, two from 16.
 CORES_PER_WORKER = 8
 #: Updates a run needs before ``compile=null`` compiles a CPU learner: twice as many as pay back

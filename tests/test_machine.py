@@ -41,14 +41,14 @@ def test_values_given_are_kept():
 def test_the_choices_are_said_in_one_line(monkeypatch):
     monkeypatch.setattr(machine, "cores", lambda: 2)
     cfg = compose(["collector.workers=2", "total_frames=50000", "device=cpu"])
-    assert cfg.machine_choice == (
-        "chosen for 2 cores: collector.envs_per_worker=16 compile=true (each can be set on the command line)")
+    assert cfg.machine_choice == (f"chosen for 2 cores: collector.envs_per_worker={machine.ENVS_PER_WORKER} "
+                                  "compile=true (each can be set on the command line)")
 
 
 @pytest.mark.parametrize("override, field", [
     ("collector.workers=-1", "collector.workers"),
     ("collector.envs_per_worker=-2", "collector.envs_per_worker"),
-    ("collector.frames_per_batch=100", "collector.frames_per_batch"),  # not whole steps of the 16 envs
+    ("collector.frames_per_batch=101", "collector.frames_per_batch"),  # not whole steps of the envs
 ])
 def test_bad_values_still_name_their_field(override, field):
     with pytest.raises(ConfigError, match=f"^{field}"):
