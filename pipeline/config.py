@@ -26,7 +26,7 @@ from omegaconf.errors import OmegaConfBaseException
 from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
 from pipeline.algos import ALGORITHMS, ALGOS
-from pipeline.machine import choose_defaults
+from pipeline.machine import CORES_PER_WORKER, ENVS_PER_WORKER, choose_defaults
 
 #: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
 CONFIG_DIR = next(
@@ -67,8 +67,9 @@ class AlgoConfig:
 
 @dataclass
 class CollectorConfig:
-    workers: int = doc("collector worker processes; 0: one per 8 cores, at least one (pipeline/machine.py says why)", 0)
-    envs_per_worker: int = doc("environments batched inside each worker (gymnasium vector env); 0: 16", 0)
+    workers: int = doc(f"collector worker processes; 0: one per {CORES_PER_WORKER} cores, at least one (pipeline/machine.py says why)", 0)
+    envs_per_worker: int = doc(f"environments batched inside each worker (gymnasium vector env); 0: {ENVS_PER_WORKER} "
+                               "(pipeline/machine.py says why)", 0)
     sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
     frames_per_batch: int = doc("frames each worker collects between two learner turns (a multiple of envs_per_worker)", 256)
     backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")

@@ -8,8 +8,9 @@ worker stepping a vector env pays that once for all its envs. How many envs is a
 learning more than of speed: an env's episode spans as many updates as the worker has envs, and
 SAC on HalfCheetah-v5 at 100k frames learned best with few of them (4 envs 5188 ± 678 over five
 seeds, 16 envs 4845 ± 421, 64 envs 4177 ± 268 over three; docs/learning.md), while 4 envs ran
-within the machine's drift of 16 (docs/performance.md, "The default shape"). More workers help
-only where collection is the bottleneck, on machines with cores to spare.
+within the machine's drift of 16 (docs/performance.md, "The default shape: 4 envs against
+16"). More workers help only where collection is the bottleneck, on machines with cores to
+spare.
 
 Compilation pays from the updates it speeds up, and costs its time at the start: it is chosen
 on a CPU learner when the run has the updates to earn that back. The learner's threads are
