@@ -68,6 +68,7 @@ def make_collector(
         device=None,  # everything is on CPU already; "cpu" casts every step's TensorDict
         pre_collect_hook=pre_collect_hook,
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
+        auto_register_policy_transforms=False,  # the envs track episode starts exactly when the policy reads them
     )
     collector.set_seed(shape.seed)
     return collector

@@ -128,6 +128,7 @@ class RayWorkers:
                 sync=shape.sync,
                 remote_configs={"num_cpus": cpus_per_worker},
                 weight_sync_schemes={},  # weights go through push(), below
+                collector_kwargs={"auto_register_policy_transforms": False},  # as the process backend's
             )
         self.actors = list(self.collector.remote_collectors)
         self._seed(shape.seed)
