@@ -5,7 +5,9 @@
    workers × envs_per_worker, sync and async; efficiency = frames/s ÷ (simulator × workers),
    with the simulator limit measured again around each configuration: this machine's speed
    drifts by 2-3× within minutes, so a limit taken once at the start misstates the ratio.
-   For k workers, k raw simulators stepping at once give the machine's own ceiling.
+   For k workers, k raw simulators stepping at once give the machine's own ceiling. Beside it,
+   TorchRL's ``Collector`` over an env and a policy that cost nothing, in the default shape: the
+   least a worker pays a step, and so the most of the raw simulator that shape can write.
 3. ``learner``: updates/s through the real ``Learner.update`` (loss, one backward, fused Adam,
    SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against TorchRL's losses, measured
    in interleaved rounds (the median round is reported, so that a noisy machine biases none);
@@ -36,12 +38,15 @@ from pathlib import Path
 
 import torch
 import torchrl.objectives as trl
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.data import Bounded
+from torchrl.envs import EnvBase
 from torchrl.objectives import SoftUpdate
 
 from collectors.envs import EnvError, inspect_env
+from collectors.exploration import VERSION_KEY
 from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
@@ -379,6 +384,80 @@ def bench_collection(
                             together, rate / together, fpb)
 
 
+class _FreeEnv(EnvBase):
+    """The real env's specs, and a step that costs only handing back a copy of one of its real
+    outputs: under TorchRL's ``Collector``, what is left is the collector's own cost a step."""
+
+    def __init__(self, env_id: str, num_envs: int):
+        from collectors.envs import make_env
+
+        real = make_env(env_id, num_envs)
+        try:
+            super().__init__(batch_size=real.batch_size)
+            self.full_observation_spec = real.full_observation_spec.clone()
+            self.full_action_spec = real.full_action_spec.clone()
+            self.full_reward_spec = real.full_reward_spec.clone()
+            self.full_done_spec = real.full_done_spec.clone()
+            self._reset_out = real.reset()
+            self._step_out = real._step(real.rand_action(self._reset_out.clone()))
+        finally:
+            real.close()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._step_out.clone()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        return self._reset_out.clone()
+
+    def _set_seed(self, seed: int | None) -> None:
+        pass
+
+
+class _FreePolicy(TensorDictModuleBase):
+    """A policy that writes a fixed action and version tag, as the workers' policy writes them."""
+
+    def __init__(self, action: torch.Tensor):
+        super().__init__()
+        self.in_keys, self.out_keys = ["observation"], ["action", VERSION_KEY]
+        self.action, self.version = action, torch.zeros(action.shape[:-1], dtype=torch.int64)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set("action", self.action.clone()).set(VERSION_KEY, self.version.clone())
+
+
+def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: float) -> float:
+    """Microseconds TorchRL's ``Collector`` spends on each step of ``envs`` envs when the env and
+    the policy cost nothing: the least a worker built on it pays a step, whatever the simulator.
+
+    In one process, on one thread, without the shared buffer's writes: a worker pays more.
+    """
+    from torchrl.collectors import Collector
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a worker
+    env = _FreeEnv(env_id, envs)
+    collector = Collector(env, _FreePolicy(env.action_spec.zero()), frames_per_batch=frames_per_batch, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    try:
+        batches = iter(collector)
+        for _ in range(3):
+            next(batches)
+        frames, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            frames += next(batches).numel()
+        return 1e6 * (time.perf_counter() - start) * envs / frames
+    finally:
+        collector.shutdown()
+        torch.set_num_threads(threads)
+
+
+def collection_ceiling(simulator_steps_per_s: float, envs: int, floor_us: float) -> float:
+    """The most a worker stepping ``envs`` envs can write, as a share of the raw simulator: its
+    envs' own steps, plus the collector's floor a step."""
+    simulated_us = 1e6 * envs / simulator_steps_per_s
+    return simulated_us / (simulated_us + floor_us)
+
+
 #: A CPU-bound process that never sleeps: a second experiment or a notebook on the same machine.
 BUSY_LOOP = "while True: pass"
 
@@ -644,7 +723,7 @@ def bench_sb3(env_id: str, steps: int) -> float | None:
     return stable_baselines("sb3", env_id, steps).get("updates_per_s")
 
 
-def collection_markdown(simulator: float, results: list[CollectionResult]) -> str:
+def collection_markdown(simulator: float, results: list[CollectionResult], floor: dict | None = None) -> str:
     rows = [
         f"simulator limit ({results[0].env if results else ''}, one process): {simulator:.0f} steps/s",
         "",
@@ -660,6 +739,11 @@ def collection_markdown(simulator: float, results: list[CollectionResult]) -> st
         f"| {r.simulator_steps_per_cpu_s:.0f} | {100 * r.cpu_efficiency:.0f}% |"
         for r in results
     ]
+    if floor:
+        rows += ["", f"TorchRL's Collector alone, {floor['envs_per_worker']} envs in {floor['frames_per_batch']}-frame batches "
+                 f"(an env and a policy that cost nothing): {floor['us_per_step']:.0f} µs a step; beside the simulator's "
+                 f"own steps, no worker of the default shape can write more than {100 * floor['ceiling']:.0f}% of the "
+                 f"raw simulator (it writes {100 * floor['default_efficiency']:.0f}%)"]
     return "\n".join(rows)
 
 
@@ -722,7 +806,14 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
         for workers, envs, sync, fpb in dict.fromkeys(grid):
             collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0, fpb))
         report["collection"] = [asdict(r) for r in collection]
-    sections.append(collection_markdown(simulator, collection))
+        floor = collector_floor(args.env, default.envs_per_worker, default.frames_per_batch, 1.0 if args.quick else 3.0)
+        around = collection[0].simulator_steps_per_s  # the default shape's, measured around it
+        report["collector_floor"] = {
+            "envs_per_worker": default.envs_per_worker, "frames_per_batch": default.frames_per_batch,
+            "us_per_step": floor, "ceiling": collection_ceiling(around, default.envs_per_worker, floor),
+            "default_efficiency": collection[0].efficiency,
+        }
+    sections.append(collection_markdown(simulator, collection, report.get("collector_floor")))
     return collection
 
 

@@ -28,6 +28,18 @@ def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
     assert 0 < floor["fraction_of_bound"] and "| sac | 256 | cpu | 28 | 0.582 |" in floor_markdown([floor])
 
 
+def test_the_collector_floor_runs_torchrl_on_the_real_envs_specs():
+    """The free env is the real one to TorchRL (its specs, keys and shapes), so that its floor is
+    the cost of collecting from the real env less the simulator's."""
+    from torchrl.envs.utils import check_env_specs
+
+    from pipeline.bench import _FreeEnv, collection_ceiling, collector_floor
+
+    check_env_specs(_FreeEnv("Pendulum-v1", 4))
+    assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3) > 0
+    assert collection_ceiling(10_000, 4, 400.0) == pytest.approx(400 / 800)  # 4 steps of 100 µs, then 400 µs
+
+
 @pytest.mark.slow
 def test_quick_bench_writes_every_part(tmp_path):
     out = tmp_path / "bench"
@@ -42,6 +54,9 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert (default.workers, default.envs_per_worker, default.frames_per_batch) in shapes
     assert all(r["frames_per_s"] > 0 and 0 < r["efficiency"] and r["simulator_steps_per_s"] > 1000 and 0 < r["cpu_efficiency"] for r in report["collection"])
     assert all(r["concurrent_simulator_steps_per_s"] > 1000 and r["efficiency_vs_concurrent"] > 0 for r in report["collection"])
+    floor = report["collector_floor"]
+    assert (floor["envs_per_worker"], floor["frames_per_batch"]) == (default.envs_per_worker, default.frames_per_batch)
+    assert floor["us_per_step"] > 0 and floor["default_efficiency"] < floor["ceiling"] < 1, "a ceiling the workers pass is no ceiling"
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     assert [(f["algo"], f["batch_size"]) for f in report["matmul_floor"]] == [("sac", 256)]
     e2e = report["end_to_end"]
