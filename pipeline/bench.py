@@ -53,7 +53,7 @@ from pipeline.algos import ALGORITHMS, BENCHMARKED
 from pipeline.learner import Learner, build_loss
 from pipeline.peers import bench_peers, stable_baselines
 from pipeline.peers import markdown as peers_markdown
-from pipeline.simulator import simulate, simulate_together
+from pipeline.simulator import in_fresh_processes, simulate, simulate_together
 
 OBS_DIM, ACT_DIM = 17, 6
 
@@ -429,12 +429,17 @@ def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: floa
     """Microseconds TorchRL's ``Collector`` spends on each step of ``envs`` envs when the env and
     the policy cost nothing: the least a worker built on it pays a step, whatever the simulator.
 
-    In one process, on one thread, without the shared buffer's writes: a worker pays more.
+    In a fresh process on one thread, as a worker runs (in the bench's own process, after the
+    other parts, it read nearly twice as high), but without the shared buffer's writes.
     """
+    return in_fresh_processes(_collector_floor_into, (env_id, envs, frames_per_batch, seconds),
+                              "TorchRL's Collector over a free env")[0]
+
+
+def _collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, seconds: float) -> None:
     from torchrl.collectors import Collector
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as in a worker
+    torch.set_num_threads(1)
     env = _FreeEnv(env_id, envs)
     collector = Collector(env, _FreePolicy(env.action_spec.zero()), frames_per_batch=frames_per_batch, total_frames=-1,
                           auto_register_policy_transforms=False)
@@ -445,10 +450,9 @@ def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: floa
         frames, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds:
             frames += next(batches).numel()
-        return 1e6 * (time.perf_counter() - start) * envs / frames
+        queue.put(1e6 * (time.perf_counter() - start) * envs / frames)
     finally:
         collector.shutdown()
-        torch.set_num_threads(threads)
 
 
 def collection_ceiling(simulator_steps_per_s: float, envs: int, floor_us: float) -> float:

@@ -34,33 +34,42 @@ def simulate(env_id: str, seconds: float, barrier=None) -> tuple[int, float, flo
     return steps, wall, cpu
 
 
-def _simulate_into(env_id: str, seconds: float, barrier, queue) -> None:
+def _simulate_into(queue, env_id: str, seconds: float, barrier) -> None:
     steps, wall, _ = simulate(env_id, seconds, barrier)
     queue.put(steps / wall)
 
 
-def simulate_together(env_id: str, processes: int, seconds: float) -> float:
-    """Total raw steps/s of ``processes`` simulators stepping at the same time: the most that
-    many workers could reach on the machine: two simulators at once need not step twice as fast
-    as one, when the cores share caches or a hypervisor's time."""
+def in_fresh_processes(target, args: tuple, what: str, processes: int = 1) -> list:
+    """What ``target(queue, *args)`` puts into its queue, in each of ``processes`` spawned
+    processes: fresh interpreters, as the workers are, started at once. A process that exits
+    without a result is a one-line error naming ``what`` it ran, not a wait."""
     ctx = multiprocessing.get_context("spawn")
-    barrier, queue = ctx.Barrier(processes), ctx.Queue()
-    procs = [ctx.Process(target=_simulate_into, args=(env_id, seconds, barrier, queue), daemon=True) for _ in range(processes)]
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=target, args=(queue, *args), daemon=True) for _ in range(processes)]
     for proc in procs:
         proc.start()
-    rates: list[float] = []
+    results: list = []
     try:
-        while len(rates) < processes:
+        while len(results) < processes:
             try:
-                rates.append(queue.get(timeout=1.0))
+                results.append(queue.get(timeout=1.0))
             except Empty:
                 dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
-                if dead:
-                    raise RuntimeError(f"simulate_together: a {env_id} simulator process exited with code {dead[0]}") from None
-        return sum(rates)
+                if dead or all(proc.exitcode == 0 for proc in procs) and queue.empty():
+                    raise RuntimeError(f"{what}: a process exited with code {dead[0] if dead else 0} "
+                                       "and no result") from None
+        return results
     finally:
         for proc in procs:
             proc.join(timeout=10)
             if proc.is_alive():
                 proc.kill()
                 proc.join()
+
+
+def simulate_together(env_id: str, processes: int, seconds: float) -> float:
+    """Total raw steps/s of ``processes`` simulators stepping at the same time: the most that
+    many workers could reach on the machine: two simulators at once need not step twice as fast
+    as one, when the cores share caches or a hypervisor's time."""
+    barrier = multiprocessing.get_context("spawn").Barrier(processes)
+    return sum(in_fresh_processes(_simulate_into, (env_id, seconds, barrier), f"a {env_id} simulator", processes))

@@ -133,6 +133,23 @@ def test_simulators_at_once_are_measured_together_and_end():
     assert not multiprocessing.active_children()
 
 
+def _exit_without_a_result(queue, code: int) -> None:
+    import os
+
+    os._exit(code)
+
+
+@pytest.mark.parametrize("code", [0, 3])
+def test_a_measuring_process_that_dies_is_an_error_not_a_wait(code):
+    import multiprocessing
+
+    from pipeline.simulator import in_fresh_processes
+
+    with pytest.raises(RuntimeError, match=f"the floor: a process exited with code {code} and no result"):
+        in_fresh_processes(_exit_without_a_result, (code,), "the floor", processes=2)
+    assert not multiprocessing.active_children()
+
+
 def test_a_bad_set_up_stops_the_learning_grid_before_any_run_trains(tmp_path, capsys):
     """TD3 reads algo.policy_delay and DDPG does not: the grid stops before TD3's run starts."""
     with pytest.raises(SystemExit) as exit:
