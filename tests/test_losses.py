@@ -1019,7 +1019,8 @@ def test_learner_target_updates_act_on_the_restored_weights():
         torch.testing.assert_close(loss.target_qvalue_network_params.get(key), expected)
 
 
-@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg", "sac_v1"])
+# SAC v1 compiles the largest graph (its value network too): 44 s of the default run on 2 cores.
+@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg", pytest.param("sac_v1", marks=pytest.mark.slow)])
 def test_compiled_learner_takes_the_eager_steps(kind):
     """``compile=true`` trains the same: the loss and its gradients as one graph take the eager
     gradients, the compiled loss draws its noise from the eager generator, and it
