@@ -425,24 +425,28 @@ class _FreePolicy(TensorDictModuleBase):
         return td.set("action", self.action.clone()).set(VERSION_KEY, self.version.clone())
 
 
-def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: float) -> float:
+def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: float, track_traj_ids: bool = True) -> float:
     """Microseconds TorchRL's ``Collector`` spends on each step of ``envs`` envs when the env and
     the policy cost nothing: the least a worker built on it pays a step, whatever the simulator.
 
     In a fresh process on one thread, as a worker runs (in the bench's own process, after the
-    other parts, it read nearly twice as high), but without the shared buffer's writes.
+    other parts, it read nearly twice as high), but without the shared buffer's writes. The
+    workers track trajectory ids: TorchRL's ``MultiCollector`` lays out the shared buffer with
+    ``("collector", "traj_ids")`` whatever its workers do, and ``SliceSampler`` reads them.
+    ``track_traj_ids=False`` gives the leanest collector TorchRL offers.
     """
-    return in_fresh_processes(_collector_floor_into, (env_id, envs, frames_per_batch, seconds),
+    return in_fresh_processes(_collector_floor_into, (env_id, envs, frames_per_batch, seconds, track_traj_ids),
                               "TorchRL's Collector over a free env")[0]
 
 
-def _collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, seconds: float) -> None:
+def _collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, seconds: float,
+                          track_traj_ids: bool) -> None:
     from torchrl.collectors import Collector
 
     torch.set_num_threads(1)
     env = _FreeEnv(env_id, envs)
     collector = Collector(env, _FreePolicy(env.action_spec.zero()), frames_per_batch=frames_per_batch, total_frames=-1,
-                          auto_register_policy_transforms=False)
+                          auto_register_policy_transforms=False, track_traj_ids=track_traj_ids)
     try:
         batches = iter(collector)
         for _ in range(3):
@@ -453,6 +457,45 @@ def _collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, 
         queue.put(1e6 * (time.perf_counter() - start) * envs / frames)
     finally:
         collector.shutdown()
+
+
+def policy_forward_us(env_id: str, envs: int, seconds: float) -> tuple[float, float]:
+    """Microseconds the workers' SAC policy takes on one step of ``envs`` envs, and its MLP alone
+    (the three matmuls and their activations): what a worker pays a step beside the collector.
+
+    In a fresh process on one thread, without gradients and sampling, as a worker runs it."""
+    return in_fresh_processes(_policy_forward_into, (env_id, envs, seconds), "the workers' policy")[0]
+
+
+def _policy_forward_into(queue, env_id: str, envs: int, seconds: float) -> None:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import MLP
+
+    from collectors.envs import make_env
+    from pipeline.builder import make_learner, make_loss, make_worker_policy
+    from pipeline.config import compose
+
+    torch.set_num_threads(1)
+    cfg, info = compose([f"env={env_id}", "device=cpu"]), inspect_env(env_id)
+    policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
+    mlp = next(module for module in policy.modules() if isinstance(module, MLP))
+    env = make_env(env_id, envs)
+    try:
+        td = env.reset()
+    finally:
+        env.close()
+
+    def us_per_call(call) -> float:
+        for _ in range(20):
+            call()
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds / 2:
+            call()
+            calls += 1
+        return 1e6 * (time.perf_counter() - start) / calls
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        queue.put((us_per_call(lambda: policy(td)), us_per_call(lambda: mlp(td["observation"]))))
 
 
 def collection_ceiling(simulator_steps_per_s: float, envs: int, floor_us: float) -> float:
@@ -745,9 +788,14 @@ def collection_markdown(simulator: float, results: list[CollectionResult], floor
     ]
     if floor:
         rows += ["", f"TorchRL's Collector alone, {floor['envs_per_worker']} envs in {floor['frames_per_batch']}-frame batches "
-                 f"(an env and a policy that cost nothing): {floor['us_per_step']:.0f} µs a step; beside the simulator's "
+                 f"(an env and a policy that cost nothing): {floor['us_per_step']:.0f} µs a step "
+                 f"({floor['us_per_step_without_traj_ids']:.0f} µs with `track_traj_ids=False`); beside the simulator's "
                  f"own steps, no worker of the default shape can write more than {100 * floor['ceiling']:.0f}% of the "
-                 f"raw simulator (it writes {100 * floor['default_efficiency']:.0f}%)"]
+                 f"raw simulator ({100 * floor['ceiling_without_traj_ids']:.0f}% without trajectory ids; it writes "
+                 f"{100 * floor['default_efficiency']:.0f}%)",
+                 "", f"The workers' SAC policy, {floor['envs_per_worker']} envs a step: {floor['policy_us']:.0f} µs (its MLP "
+                 f"alone {floor['mlp_us']:.0f} µs); with it beside the leanest collector, no worker can write more than "
+                 f"{100 * floor['ceiling_with_policy']:.0f}% ({100 * floor['ceiling_with_mlp']:.0f}% with the bare MLP)"]
     return "\n".join(rows)
 
 
@@ -810,12 +858,21 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
         for workers, envs, sync, fpb in dict.fromkeys(grid):
             collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0, fpb))
         report["collection"] = [asdict(r) for r in collection]
-        floor = collector_floor(args.env, default.envs_per_worker, default.frames_per_batch, 1.0 if args.quick else 3.0)
+        floor, lean = (collector_floor(args.env, default.envs_per_worker, default.frames_per_batch, 1.0 if args.quick else 3.0,
+                                       track_traj_ids) for track_traj_ids in (True, False))
         around = collection[0].simulator_steps_per_s  # the default shape's, measured around it
         report["collector_floor"] = {
             "envs_per_worker": default.envs_per_worker, "frames_per_batch": default.frames_per_batch,
             "us_per_step": floor, "ceiling": collection_ceiling(around, default.envs_per_worker, floor),
+            "us_per_step_without_traj_ids": lean,
+            "ceiling_without_traj_ids": collection_ceiling(around, default.envs_per_worker, lean),
             "default_efficiency": collection[0].efficiency,
+        }
+        policy_us, mlp_us = policy_forward_us(args.env, default.envs_per_worker, 1.0 if args.quick else 3.0)
+        report["collector_floor"] |= {
+            "policy_us": policy_us, "mlp_us": mlp_us,
+            "ceiling_with_policy": collection_ceiling(around, default.envs_per_worker, lean + policy_us),
+            "ceiling_with_mlp": collection_ceiling(around, default.envs_per_worker, lean + mlp_us),
         }
     sections.append(collection_markdown(simulator, collection, report.get("collector_floor")))
     return collection

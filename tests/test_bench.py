@@ -30,13 +30,17 @@ def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
 
 def test_the_collector_floor_runs_torchrl_on_the_real_envs_specs():
     """The free env is the real one to TorchRL (its specs, keys and shapes), so that its floor is
-    the cost of collecting from the real env less the simulator's."""
+    the cost of collecting from the real env less the simulator's; the workers' policy is timed
+    beside it."""
     from torchrl.envs.utils import check_env_specs
 
-    from pipeline.bench import _FreeEnv, collection_ceiling, collector_floor
+    from pipeline.bench import _FreeEnv, collection_ceiling, collector_floor, policy_forward_us
 
     check_env_specs(_FreeEnv("Pendulum-v1", 4))
     assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3) > 0
+    assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3, track_traj_ids=False) > 0
+    policy_us, mlp_us = policy_forward_us("Pendulum-v1", 4, seconds=0.3)
+    assert 0 < mlp_us < policy_us, "the policy is its MLP and more"
     assert collection_ceiling(10_000, 4, 400.0) == pytest.approx(400 / 800)  # 4 steps of 100 µs, then 400 µs
 
 
@@ -57,6 +61,8 @@ def test_quick_bench_writes_every_part(tmp_path):
     floor = report["collector_floor"]
     assert (floor["envs_per_worker"], floor["frames_per_batch"]) == (default.envs_per_worker, default.frames_per_batch)
     assert floor["us_per_step"] > 0 and floor["default_efficiency"] < floor["ceiling"] < 1, "a ceiling the workers pass is no ceiling"
+    assert floor["us_per_step_without_traj_ids"] > 0 and floor["default_efficiency"] < floor["ceiling_without_traj_ids"] < 1
+    assert floor["default_efficiency"] < floor["ceiling_with_policy"] < floor["ceiling_with_mlp"] < floor["ceiling_without_traj_ids"]
     assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     assert [(f["algo"], f["batch_size"]) for f in report["matmul_floor"]] == [("sac", 256)]
     e2e = report["end_to_end"]
