@@ -432,7 +432,7 @@ def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: floa
     In a fresh process on one thread, as a worker runs (in the bench's own process, after the
     other parts, it read nearly twice as high), but without the shared buffer's writes. The
     workers track trajectory ids: TorchRL's ``MultiCollector`` lays out the shared buffer with
-    ``("collector", "traj_ids")`` whatever its workers do, and ``SliceSampler`` reads them.
+    ``("collector", "traj_ids")`` whatever its workers do, and ``SliceSampler`` can slice by them.
     ``track_traj_ids=False`` gives the leanest collector TorchRL offers.
     """
     return in_fresh_processes(_collector_floor_into, (env_id, envs, frames_per_batch, seconds, track_traj_ids),
