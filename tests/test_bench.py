@@ -28,20 +28,25 @@ def test_the_matmul_floor_counts_every_matmul_of_a_sac_update():
     assert 0 < floor["fraction_of_bound"] and "| sac | 256 | cpu | 28 | 0.582 |" in floor_markdown([floor])
 
 
-def test_the_collector_floor_runs_torchrl_on_the_real_envs_specs():
-    """The free env is the real one to TorchRL (its specs, keys and shapes), so that its floor is
-    the cost of collecting from the real env less the simulator's; the workers' policy is timed
-    beside it."""
+def test_the_free_env_is_the_real_one_to_torchrl():
+    """Its specs, keys and shapes are the real env's, so that the collector's floor over it is the
+    cost of collecting from the real env less the simulator's."""
     from torchrl.envs.utils import check_env_specs
 
-    from pipeline.bench import _FreeEnv, collection_ceiling, collector_floor, policy_forward_us
+    from pipeline.bench import _FreeEnv, collection_ceiling
 
     check_env_specs(_FreeEnv("Pendulum-v1", 4))
+    assert collection_ceiling(10_000, 4, 400.0) == pytest.approx(400 / 800)  # 4 steps of 100 µs, then 400 µs
+
+
+@pytest.mark.slow  # three fresh processes (25 s on 2 cores); test_quick_bench_writes_every_part runs them too
+def test_the_collector_floor_and_the_workers_policy_are_timed_in_fresh_processes():
+    from pipeline.bench import collector_floor, policy_forward_us
+
     assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3) > 0
     assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3, track_traj_ids=False) > 0
     policy_us, mlp_us = policy_forward_us("Pendulum-v1", 4, seconds=0.3)
     assert 0 < mlp_us < policy_us, "the policy is its MLP and more"
-    assert collection_ceiling(10_000, 4, 400.0) == pytest.approx(400 / 800)  # 4 steps of 100 µs, then 400 µs
 
 
 @pytest.mark.slow

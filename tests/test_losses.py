@@ -1020,7 +1020,9 @@ def test_learner_target_updates_act_on_the_restored_weights():
 
 
 # SAC v1 compiles the largest graph (its value network too): 44 s of the default run on 2 cores.
-@pytest.mark.parametrize("kind", ["sac", "td3", "ddpg", pytest.param("sac_v1", marks=pytest.mark.slow)])
+# DDPG's graph is TD3's without the twin critic and the delay (dynamo traces it in the default
+# run's test_compiled_delayed_actor_compiles_once_per_phase).
+@pytest.mark.parametrize("kind", ["sac", "td3", *(pytest.param(k, marks=pytest.mark.slow) for k in ("ddpg", "sac_v1"))])
 def test_compiled_learner_takes_the_eager_steps(kind):
     """``compile=true`` trains the same: the loss and its gradients as one graph take the eager
     gradients, the compiled loss draws its noise from the eager generator, and it

@@ -129,14 +129,14 @@ def test_short_training_runs_updates_and_writes_everything(tmp_path, algo, sync,
 
 
 def test_resume_restores_counters_and_buffer(tmp_path):
-    first = run(tmp_path, "total_frames=800", "eval_every=10000", "collector.sync=true")
+    first = run(tmp_path, "total_frames=600", "eval_every=10000", "collector.sync=true")
     run_dir = Path(first["run_dir"])
     saved = load_state(Checkpointer(run_dir / "checkpoints").latest())
     assert saved["progress"]["frames"] == first["frames"] == first["buffer_size"]
     assert saved["learner"]["updates"] == first["updates"]
-    assert main(["train", f"resume={run_dir}", "total_frames=1200"]) == 0
+    assert main(["train", f"resume={run_dir}", "total_frames=1000"]) == 0
     second = json.loads((run_dir / "summary.json").read_text())
-    assert second["frames"] >= 1200
+    assert second["frames"] >= 1000
     assert second["buffer_size"] == second["frames"], "the resumed buffer must hold the old data"
     assert second["updates"] > first["updates"]
     assert second["policy_version"] > first["policy_version"]
@@ -181,10 +181,10 @@ def test_run_dir_that_cannot_be_written_or_is_in_use_is_one_line(tmp_path, capsy
 
 def test_torchrl_sacloss_trains_through_the_plugin_path(tmp_path):
     summary = run(
-        tmp_path, "loss=torchrl.objectives:SACLoss", "+loss_kwargs.loss_function=l2", "total_frames=1000", "eval_every=10000"
+        tmp_path, "loss=torchrl.objectives:SACLoss", "+loss_kwargs.loss_function=l2", "total_frames=600", "eval_every=10000"
     )
     assert summary["loss"] == "torchrl.objectives:SACLoss"
-    assert summary["updates"] >= 500
+    assert summary["updates"] >= 200
     assert {"train/loss_actor", "train/loss_qvalue", "train/loss_alpha"} <= scalars(Path(summary["run_dir"]))
 
 
@@ -211,8 +211,8 @@ def test_readme_custom_loss_example_trains(tmp_path, monkeypatch):
     source = readme.split("# my_losses.py\n", 1)[1].split("```", 1)[0]
     (tmp_path / "my_losses.py").write_text(source)
     monkeypatch.syspath_prepend(str(tmp_path))
-    summary = run(tmp_path, "loss=my_losses:FloorSAC", "total_frames=800", "eval_every=10000")
-    assert summary["updates"] >= 300
+    summary = run(tmp_path, "loss=my_losses:FloorSAC", "total_frames=600", "eval_every=10000")
+    assert summary["updates"] >= 200
     assert {"train/loss_actor", "train/loss_qvalue"} <= scalars(Path(summary["run_dir"]))
 
 

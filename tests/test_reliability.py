@@ -70,7 +70,9 @@ def test_repeated_failures_stop_after_max_worker_restarts_with_a_checkpoint(tmp_
 
 @pytest.mark.parametrize(
     "env_id, key, envs",
-    [("NaNRewardPendulum-v0", "reward", 1), ("NaNObsPendulum-v0", "observation", 1), ("NaNObsPendulum-v0", "observation", 2)],
+    [("NaNRewardPendulum-v0", "reward", 1),
+     # one env's guard is also checked alone (test_guard_on_a_non_finite_step); 2 envs run the vector guard
+     pytest.param("NaNObsPendulum-v0", "observation", 1, marks=pytest.mark.slow), ("NaNObsPendulum-v0", "observation", 2)],
 )
 def test_non_finite_env_output_stops_the_run_naming_key_worker_and_step(tmp_path, monkeypatch, env_id, key, envs):
     monkeypatch.setenv("FAULT_STEP", "150")
@@ -383,7 +385,8 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
     "signals, when, code",
     [((signal.SIGTERM,), "start-up", 143),  # the workers are still being spawned
      ((signal.SIGINT, signal.SIGINT), "running", 130),  # Ctrl-C twice: the second one waits its turn
-     ((signal.SIGHUP,), "running", 129)],  # the terminal closed
+     # the terminal closed: SIGTERM's path (pipeline/signals.py), stopped at start-up and while running by default
+     pytest.param((signal.SIGHUP,), "running", 129, marks=pytest.mark.slow)],
 )
 def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, signals, when, code):
     run_dir, shm = tmp_path / "run", shm_entries()

@@ -82,6 +82,7 @@ def _cpu_s_by_thread() -> dict[int, float]:
     return {t.id: t.user_time + t.system_time for t in psutil.Process().threads()}
 
 
+@pytest.mark.slow  # compiling SAC takes 45-55 s of the default run on 2 cores; the tuner's eager tests stay in it
 @pytest.mark.skipif(torch.get_num_threads() < 2, reason="one intra-op thread: nothing to tune")
 def test_a_compiled_learner_runs_on_the_count_set_after_it_compiled():
     """The tuner takes a compiled learner off a second thread that only spins on a busy machine:
