@@ -435,18 +435,20 @@ def collector_floor(env_id: str, envs: int, frames_per_batch: int, seconds: floa
     ``("collector", "traj_ids")`` whatever its workers do, and ``SliceSampler`` can slice by them.
     ``track_traj_ids=False`` gives the leanest collector TorchRL offers.
     """
-    return in_fresh_processes(_collector_floor_into, (env_id, envs, frames_per_batch, seconds, track_traj_ids),
+    options = {"track_traj_ids": track_traj_ids}
+    return in_fresh_processes(collector_floor_into, (env_id, envs, frames_per_batch, seconds, options),
                               "TorchRL's Collector over a free env")[0]
 
 
-def _collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, seconds: float,
-                          track_traj_ids: bool) -> None:
+def collector_floor_into(queue, env_id: str, envs: int, frames_per_batch: int, seconds: float, options: dict) -> None:
+    """``collector_floor``'s measurement in the calling process, with ``options`` passed to TorchRL's
+    ``Collector`` (``docs/bench/collector_options.py`` times each of its options)."""
     from torchrl.collectors import Collector
 
     torch.set_num_threads(1)
     env = _FreeEnv(env_id, envs)
     collector = Collector(env, _FreePolicy(env.action_spec.zero()), frames_per_batch=frames_per_batch, total_frames=-1,
-                          auto_register_policy_transforms=False, track_traj_ids=track_traj_ids)
+                          auto_register_policy_transforms=False, **options)
     try:
         batches = iter(collector)
         for _ in range(3):

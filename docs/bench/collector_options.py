@@ -3,11 +3,7 @@
 fresh process on one thread, two interleaved rounds. Run from the repository root:
 ``python docs/bench/collector_options.py``."""
 
-import time
-
-import torch
-
-from pipeline.bench import _FreeEnv, _FreePolicy
+from pipeline.bench import collector_floor_into
 from pipeline.simulator import in_fresh_processes
 
 OPTIONS = {
@@ -21,27 +17,9 @@ OPTIONS = {
 }
 
 
-def floor_into(queue, options: dict, seconds: float = 4.0) -> None:
-    from torchrl.collectors import Collector
-
-    torch.set_num_threads(1)
-    env = _FreeEnv("HalfCheetah-v5", 4)
-    collector = Collector(env, _FreePolicy(env.action_spec.zero()), frames_per_batch=256, total_frames=-1,
-                          auto_register_policy_transforms=False, **options)
-    try:
-        batches = iter(collector)
-        for _ in range(3):
-            next(batches)
-        frames, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            frames += next(batches).numel()
-        queue.put(1e6 * (time.perf_counter() - start) * 4 / frames)
-    finally:
-        collector.shutdown()
-
-
 if __name__ == "__main__":
     for round_ in (1, 2):
         for name, options in OPTIONS.items():
-            us = in_fresh_processes(floor_into, (options,), f"the collector with {name}")[0]
+            us = in_fresh_processes(collector_floor_into, ("HalfCheetah-v5", 4, 256, 4.0, options),
+                                    f"the collector with {name}")[0]
             print(f"round {round_}: {name}: {us:.0f} µs a step", flush=True)
