@@ -491,13 +491,13 @@ def test_a_collected_weight_sync_scheme_sends_nothing_to_the_workers():
         ours_queue.get(timeout=0.5)
 
 
-def test_a_worker_never_runs_at_a_higher_priority_than_the_learner_it_inherits():
+def test_a_worker_never_runs_at_a_higher_priority_than_the_learner_it_inherits(tmp_path):
     """Under ``nice 5``, collector.nice=0 keeps the worker at 5: lowering it would need privileges
     (and the worker would die on EPERM as a normal user)."""
     script = (
-        "import os, sys, tempfile; from pathlib import Path; from collectors.envs import make_env, WorkerSpec\n"
+        "import os, sys; from pathlib import Path; from collectors.envs import make_env, WorkerSpec\n"
         "for n in (0, 7):\n"
-        "    make_env('Pendulum-v1', 1, WorkerSpec(0, Path(tempfile.mkdtemp()), 'stop', os.getppid(), n))\n"
+        f"    make_env('Pendulum-v1', 1, WorkerSpec(0, Path({str(tmp_path)!r}), 'stop', os.getppid(), n))\n"
         "    print(os.getpriority(os.PRIO_PROCESS, 0))\n"
     )
     out = subprocess.run(["nice", "-n", "5", sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
