@@ -34,6 +34,7 @@ import statistics
 import tempfile
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -537,8 +538,6 @@ def bench_under_load(busy: int, frames: int, overrides: tuple[str, ...] = ()) ->
 def bench_startup(env_id: str, workers: int) -> dict:
     """Seconds until ``workers`` spawned workers report ready (the collector's constructor), the
     number ``collector.workers`` is checked against before a run starts."""
-    from functools import partial
-
     from collectors.envs import CollectionShape
     from collectors.factory import make_collector, shutdown_collector
     from collectors.supervisor import started
@@ -721,8 +720,6 @@ def bench_ray_buffers(env_id: str, batches: int = 20, samples: int = 200) -> dic
     """Milliseconds of the learner's time per update at UTD 1 (200-frame batches), for the two
     ways Ray actors can feed it: fetch each batch and extend a local buffer, then sample it; or
     sample a Ray-hosted buffer (TorchRL's ``service_backend="ray"``) that the actors extend."""
-    from functools import partial
-
     import ray
     from torchrl.collectors.distributed import RayCollector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -860,21 +857,19 @@ def _simulator_and_collection(args, parts: set, report: dict, sections: list) ->
         for workers, envs, sync, fpb in dict.fromkeys(grid):
             collection.append(bench_collection(args.env, workers, envs, sync, 2.0 if args.quick else 8.0, fpb))
         report["collection"] = [asdict(r) for r in collection]
-        floor, lean = (collector_floor(args.env, default.envs_per_worker, default.frames_per_batch, 1.0 if args.quick else 3.0,
-                                       track_traj_ids) for track_traj_ids in (True, False))
-        around = collection[0].simulator_steps_per_s  # the default shape's, measured around it
+        envs, seconds = default.envs_per_worker, 1.0 if args.quick else 3.0
+        floor, lean = (collector_floor(args.env, envs, default.frames_per_batch, seconds, track_traj_ids)
+                       for track_traj_ids in (True, False))
+        policy_us, mlp_us = policy_forward_us(args.env, envs, seconds)
+        # The default shape's simulator rate, measured around it.
+        ceiling = partial(collection_ceiling, collection[0].simulator_steps_per_s, envs)
         report["collector_floor"] = {
-            "envs_per_worker": default.envs_per_worker, "frames_per_batch": default.frames_per_batch,
-            "us_per_step": floor, "ceiling": collection_ceiling(around, default.envs_per_worker, floor),
-            "us_per_step_without_traj_ids": lean,
-            "ceiling_without_traj_ids": collection_ceiling(around, default.envs_per_worker, lean),
-            "default_efficiency": collection[0].efficiency,
-        }
-        policy_us, mlp_us = policy_forward_us(args.env, default.envs_per_worker, 1.0 if args.quick else 3.0)
-        report["collector_floor"] |= {
+            "envs_per_worker": envs, "frames_per_batch": default.frames_per_batch,
+            "us_per_step": floor, "ceiling": ceiling(floor),
+            "us_per_step_without_traj_ids": lean, "ceiling_without_traj_ids": ceiling(lean),
             "policy_us": policy_us, "mlp_us": mlp_us,
-            "ceiling_with_policy": collection_ceiling(around, default.envs_per_worker, lean + policy_us),
-            "ceiling_with_mlp": collection_ceiling(around, default.envs_per_worker, lean + mlp_us),
+            "ceiling_with_policy": ceiling(lean + policy_us), "ceiling_with_mlp": ceiling(lean + mlp_us),
+            "default_efficiency": collection[0].efficiency,
         }
     sections.append(collection_markdown(simulator, collection, report.get("collector_floor")))
     return collection

@@ -1019,7 +1019,7 @@ def test_learner_target_updates_act_on_the_restored_weights():
         torch.testing.assert_close(loss.target_qvalue_network_params.get(key), expected)
 
 
-# SAC v1 compiles the largest graph (its value network too): 44 s of the default run on 2 cores.
+# SAC v1 compiles the largest graph (its value network too): 44 s on 2 cores.
 # DDPG's graph is TD3's without the twin critic and the delay (dynamo traces it in the default
 # run's test_compiled_delayed_actor_compiles_once_per_phase).
 @pytest.mark.parametrize("kind", ["sac", "td3", *(pytest.param(k, marks=pytest.mark.slow) for k in ("ddpg", "sac_v1"))])
