@@ -51,6 +51,22 @@ class WorkerSpec:
 
 
 @dataclass(frozen=True)
+class Render:
+    """Envs that render ``rgb_array`` frames: MuJoCo's at ``size`` (width, height; None: the
+    env's own), other envs at their own size."""
+
+    size: tuple[int, int] | None = None
+
+    def make(self, env_id: str) -> gym.Env:
+        if self.size is not None:
+            try:
+                return gym_make(env_id, render_mode="rgb_array", width=self.size[0], height=self.size[1])
+            except TypeError:  # an env whose constructor takes no frame size
+                pass
+        return gym_make(env_id, render_mode="rgb_array")
+
+
+@dataclass(frozen=True)
 class CollectionShape:
     """What the workers of any backend collect: how many, over how many envs each, in batches of
     ``frames_per_batch`` per worker, with ``init_random_frames`` uniform ones first; transitions
@@ -70,7 +86,8 @@ class CollectionShape:
 
 
 def make_env(
-    env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False
+    env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False,
+    render: Render | None = None,
 ) -> EnvBase:
     """One TorchRL env (a ``ReturnGymWrapper``); ``num_envs`` > 1 steps a gymnasium sync vector
     env of that size inside it.
@@ -79,14 +96,15 @@ def make_env(
     reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a one-env step
     here). In a worker, each gymnasium env is wrapped in an ``EnvGuard``, and a vector env in a
     ``VectorEnvGuard`` that checks the batch. The MuJoCo envs of a vector env share one model
-    (``share_mujoco_model``) unless ``worker.share_model`` is false.
+    (``share_mujoco_model``) unless ``worker.share_model`` is false. ``render`` builds the envs
+    with ``render_mode="rgb_array"`` (for videos of the evaluation).
     """
     if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
         die_with_parent(worker.parent_pid)
         if worker.nice > os.getpriority(os.PRIO_PROCESS, 0):  # lowering it back would need privileges
             os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
     if num_envs > 1:
-        envs = [_make_gym(env_id, worker, index) for index in range(num_envs)]
+        envs = [_make_gym(env_id, worker, index, render) for index in range(num_envs)]
         if worker is None or worker.share_model:
             share_mujoco_model(envs)
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
@@ -96,7 +114,7 @@ def make_env(
         )
         env = ReturnGymWrapper(vector if worker is None else VectorEnvGuard(vector))
     else:
-        env = ReturnGymWrapper(_make_gym(env_id, worker, 0))
+        env = ReturnGymWrapper(_make_gym(env_id, worker, 0, render))
     return TransformedEnv(env, InitTracker()) if episode_starts else env
 
 
@@ -199,8 +217,8 @@ def _itself(env: gym.Env) -> gym.Env:
     return env
 
 
-def _make_gym(env_id: str, worker: WorkerSpec | None, index: int) -> gym.Env:
-    env = gym_make(env_id)
+def _make_gym(env_id: str, worker: WorkerSpec | None, index: int, render: Render | None = None) -> gym.Env:
+    env = gym_make(env_id) if render is None else render.make(env_id)
     if worker is None:
         return env
     return EnvGuard(env, worker.worker, index, worker.fault_dir, worker.non_finite)

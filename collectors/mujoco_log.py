@@ -14,7 +14,7 @@ log = logging.getLogger(__name__)
 GYMNASIUM_ASSET_DEPRECATIONS = ("compiler attribute 'settotalmass' is deprecated",)
 
 
-def gym_make(env_id: str) -> gym.Env:
+def gym_make(env_id: str, **kwargs) -> gym.Env:
     """``gymnasium.make``, with MuJoCo's warnings sent to ``logging``.
 
     MuJoCo's own handler prints each warning and appends it to a MUJOCO_LOG.TXT in the working
@@ -24,7 +24,7 @@ def gym_make(env_id: str) -> gym.Env:
     """
     if mujoco.get_mju_user_warning() is None:
         mujoco.set_mju_user_warning(_mujoco_warning)
-    return gym.make(env_id)
+    return gym.make(env_id, **kwargs)
 
 
 def _mujoco_warning(message: str) -> None:

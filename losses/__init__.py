@@ -2,12 +2,13 @@
 
 from losses.common import BatchError
 from losses.deterministic import DDPGLoss, TD3Loss
-from losses.networks import make_deterministic_actor, make_qvalue, make_tanh_normal_actor, make_value, mlp
+from losses.networks import DeterministicPolicy, make_deterministic_actor, make_qvalue, make_tanh_normal_actor, make_value, mlp
 from losses.sac import SACLoss
 
 __all__ = [
     "BatchError",
     "DDPGLoss",
+    "DeterministicPolicy",
     "SACLoss",
     "TD3Loss",
     "make_deterministic_actor",

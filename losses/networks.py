@@ -76,6 +76,33 @@ def make_deterministic_actor(
     return Actor(net, in_keys=["observation"], out_keys=["action"], spec=action_spec)
 
 
+class DeterministicPolicy(nn.Module):
+    """The deterministic action of an actor of ``make_tanh_normal_actor`` (tanh of the mean, in
+    the bounds) or ``make_deterministic_actor`` (μ(s)), as a plain tensor-in, tensor-out module.
+
+    This is what an exporter traces: no TensorDict, no distribution, no exploration mode. It
+    shares the actor's parameters, so it acts as the actor does under
+    ``ExplorationType.DETERMINISTIC``, to float rounding (TorchRL's tanh clamps at 1 − 1e-7).
+    """
+
+    def __init__(self, actor: TensorDictModule):
+        super().__init__()
+        if isinstance(actor, ProbabilisticActor) and actor.module[-1].distribution_class is TanhNormal:
+            spec = actor.spec["action"]
+            self.net = actor.module[0].module
+            self.bounds = _ScaleToBounds(spec.space.low, spec.space.high)
+        elif isinstance(actor, Actor) and isinstance(actor.module[-1], _ScaleToBounds):
+            self.net, self.bounds = actor.module, None
+        else:
+            raise TypeError(f"{type(actor).__name__} is not an actor of make_tanh_normal_actor or make_deterministic_actor")
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        if self.bounds is None:
+            return self.net(observation)
+        loc, _scale = self.net(observation)
+        return self.bounds(loc)
+
+
 class StateAction(nn.Module):
     """Q(s, a) with (s, a) concatenated, as in the papers."""
 

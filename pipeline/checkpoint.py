@@ -338,9 +338,7 @@ def restore_buffer(checkpoint: Checkpoint, replay_buffer: ReplayBuffer) -> None:
     length = meta["len"]
     rows = TensorDict(batch_size=[length])
     for leaf in meta["leaves"]:
-        data = np.fromfile(checkpoint.path / leaf["file"], dtype=np.uint8)
-        tensor = torch.from_numpy(data).view(DTYPES[leaf["dtype"]]).reshape(length, *leaf["shape"])
-        rows.set(tuple(leaf["key"]), tensor)
+        rows.set(tuple(leaf["key"]), read_leaf(checkpoint, tuple(leaf["key"])))
     replay_buffer.storage.set(torch.arange(length), rows)
     replay_buffer._writer._cursor = meta["cursor"]
     replay_buffer._writer._write_count = meta["write_count"]
@@ -353,6 +351,17 @@ def restore_buffer(checkpoint: Checkpoint, replay_buffer: ReplayBuffer) -> None:
         top = meta["priorities"]["max"]
         sampler._max_priority = (None, None) if top is None else (torch.tensor(top), None)
         replay_buffer._prioritized_sampler_write_count = meta["priorities"]["marked"]
+
+
+def read_leaf(checkpoint: Checkpoint, key: tuple[str, ...]) -> torch.Tensor | None:
+    """One key's stored rows of a checkpoint loaded with its buffer (verified), None if the
+    buffer holds no such key."""
+    meta = checkpoint.buffer
+    leaf = next((leaf for leaf in (meta or {}).get("leaves", ()) if tuple(leaf["key"]) == key), None)
+    if leaf is None:
+        return None
+    data = np.fromfile(checkpoint.path / leaf["file"], dtype=np.uint8)
+    return torch.from_numpy(data).view(DTYPES[leaf["dtype"]]).reshape(meta["len"], *leaf["shape"])
 
 
 def _fsync_dir(path: Path) -> None:

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from pathlib import Path
 
 from pipeline.algos import ALGORITHMS
 from pipeline.arguments import Parser, positive_int
-from pipeline.config import ConfigError, compose, field_docs
+from pipeline.config import ConfigError, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
-       offpolicy eval RUN_DIR [--episodes N] [loss=.. env=..]   evaluate a run's latest checkpoint deterministically
+       offpolicy eval RUN_DIR [--episodes N] [--seed S] [--video FILE.mp4] [loss=.. env=..]   evaluate a run's latest checkpoint deterministically
+       offpolicy export RUN_DIR --format onnx|pt2 [--out FILE]   the deterministic actor as ONNX or torch.export, checked
        offpolicy bench [--parts ..] [--quick] [--json FILE]   simulator, collection, learner and end-to-end speed
        offpolicy learning [--envs ..] [--algos ..] [--seeds ..]   the learning benchmark: grid, table, plots"""
 
@@ -50,6 +50,8 @@ def _main(argv: list[str]) -> int:
         return _train(rest)
     if command == "eval":
         return _eval(rest)
+    if command == "export":
+        return _export(rest)
     if command == "bench":
         from pipeline.bench import main as bench
 
@@ -62,24 +64,12 @@ def _main(argv: list[str]) -> int:
 
 
 def _train(overrides: list[str]) -> int:
-    from collectors.envs import EnvError, inspect_env
-    from pipeline.train import strict_json, train
+    from pipeline.api import train
+    from pipeline.train import strict_json
 
-    resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), "")
     try:
-        if resume:
-            saved = Path(resume) / "config.yaml"
-            if not Path(resume).is_dir():
-                return _fail(f"resume: {resume!r} does not exist" if not Path(resume).exists()
-                             else f"resume: {resume!r} is not a run folder")
-            if not saved.exists():
-                return _fail(f"resume: {resume!r} has no config.yaml")
-            cfg = compose(overrides, base=saved)
-        else:
-            cfg = compose(overrides)
-        inspect_env(cfg.env)
-        summary = train(cfg)
-    except (ConfigError, EnvError) as err:
+        summary = train(overrides)
+    except ConfigError as err:
         return _fail(str(err))
     print(strict_json({k: summary[k] for k in ("frames", "updates", "wall_time_s", "eval_return_mean")}))
     if summary["run_dir"] is None:
@@ -94,25 +84,72 @@ def _train(overrides: list[str]) -> int:
     return summary["exit_code"]
 
 
-def _eval(args: list[str]) -> int:
-    parser = Parser(prog="offpolicy eval")
+def _run_parser(prog: str) -> Parser:
+    """RUN_DIR, a checkpoint of it, and the modules its config names, vouched for."""
+    parser = Parser(prog=prog)
     parser.add_argument("run_dir")
-    parser.add_argument("--episodes", type=positive_int, default=None, help="episodes to average (default: eval_episodes)")
+    parser.add_argument("--checkpoint", default=None, help="a step-N folder of RUN_DIR/checkpoints (default: the newest that verifies)")
+    parser.add_argument("--force", action="store_true", help="replace an output file that exists")
     parser.add_argument("imports", nargs="*", metavar="loss=MODULE:CLASS | env=MODULE:ID",
                         help="the custom loss or env module the run's config names, vouched for: a run folder "
-                             "alone never makes eval import code")
-    ns = parser.parse_intermixed_args(args)
-    bad = [a for a in ns.imports if a.partition("=")[0] not in ("loss", "env") or not a.partition("=")[2]]
+                             "alone never makes offpolicy import code")
+    return parser
+
+
+def _imports(parser: Parser, imports: list[str]) -> tuple[str, ...]:
+    bad = [a for a in imports if a.partition("=")[0] not in ("loss", "env") or not a.partition("=")[2]]
     if bad:
         parser.error(f"{bad[0]!r}: only loss=MODULE:CLASS and env=MODULE:ID are accepted after RUN_DIR")
+    return tuple(imports)
+
+
+def _eval(args: list[str]) -> int:
+    parser = _run_parser("offpolicy eval")
+    parser.add_argument("--episodes", type=positive_int, default=None, help="episodes to average (default: the run's eval_episodes)")
+    parser.add_argument("--seed", type=int, default=None, help="the evaluation envs' seed (default: the run's own, "
+                        "so the checkpoint a run evaluated last gives that evaluation's figure)")
+    parser.add_argument("--video", default=None, metavar="FILE.mp4", help="write the first episode(s) as an MP4, the return burned in")
+    parser.add_argument("--video-episodes", type=positive_int, default=1, help="episodes written with --video (FILE-2.mp4, ...)")
+    ns = parser.parse_intermixed_args(args)
+    imports = _imports(parser, ns.imports)
     from collectors.envs import EnvError
-    from pipeline.evaluate_run import evaluate_run
+    from pipeline.api import RunError, evaluate
 
     try:
-        mean, std, n, checkpoint = evaluate_run(Path(ns.run_dir), ns.episodes, tuple(ns.imports))
-    except (ConfigError, EnvError, FileNotFoundError) as err:
+        r = evaluate(Path(ns.run_dir), ns.episodes, ns.seed, ns.checkpoint, imports, ns.video, ns.video_episodes, ns.force)
+    except (ConfigError, EnvError, RunError) as err:
         return _fail(str(err))
-    print(f"eval return over {n} episodes: {mean:.2f} ± {std:.2f} (checkpoint {checkpoint})")
+    print(f"eval return over {len(r.returns)} episodes: {r.mean:.2f} ± {r.std:.2f} (std; standard error of the mean "
+          f"{r.stderr:.2f}), seed {r.seed}, checkpoint {r.checkpoint} at {r.frames} frames")
+    if r.run_eval_return is not None:
+        print(f"the run's own evaluation of this checkpoint: {r.run_eval_return:.2f}")
+    for path in r.videos:
+        print(f"video: {path}")
+    return 0
+
+
+def _export(args: list[str]) -> int:
+    from pipeline.export import FORMATS, SAMPLES
+
+    parser = _run_parser("offpolicy export")
+    parser.add_argument("--format", required=True, choices=list(FORMATS), help="onnx (onnxruntime, C++, TensorRT) or "
+                        "pt2 (torch.export.load)")
+    parser.add_argument("--out", default=None, help="the file to write (default: RUN_DIR/policy.onnx or .pt2), "
+                        "its sidecar beside it as FILE.json")
+    ns = parser.parse_intermixed_args(args)
+    imports = _imports(parser, ns.imports)
+    from collectors.envs import EnvError
+    from pipeline.api import RunError, export_policy
+
+    try:
+        meta = export_policy(Path(ns.run_dir), ns.format, ns.out, ns.force, ns.checkpoint, imports)
+    except (ConfigError, EnvError, RunError) as err:
+        return _fail(str(err))
+    check = meta["check"]
+    out = Path(ns.out) if ns.out else Path(ns.run_dir) / meta["file"]
+    print(f"exported {meta['algo']} on {meta['env']} ({meta['policy']}) as {ns.format}: {out} (sidecar {out}.json); "
+          f"max |Δ| against the checkpoint's actor {check['max_abs_diff']:.2e} over {check['observations']} "
+          f"observations from the {check['from']} (of {SAMPLES} asked)")
     return 0
 
 

@@ -115,6 +115,10 @@ class RayConfig:
 class LoggerConfig:
     log_every: int = doc("frames between two tensorboard writes of training scalars", 1000)
     progress: bool = doc("show the progress bar", True)
+    video: bool = doc(
+        "log one episode of each evaluation to tensorboard as a video (160 × 160, every 4th step, at most 250 "
+        "frames; needs the video extra and, for MuJoCo, EGL or OSMesa)", False
+    )
 
 
 @dataclass
@@ -131,7 +135,10 @@ class TrainConfig:
     utd_ratio: float = doc("updates per collected frame, held by the rate limiter", 1.0)
     publish_every: int = doc("updates between two weight publications to the workers", 100)
     eval_every: int = doc("frames between two deterministic evaluations", 3_000)
-    eval_episodes: int = doc("episodes per evaluation, run side by side in one vector env", 5)
+    eval_episodes: int = doc(
+        "episodes per evaluation, run side by side in one vector env, from the same seeds at every evaluation "
+        "(10, as the published curves; the standard error of their mean is reported beside it)", 10
+    )
     checkpoint_every: int = doc("frames between two checkpoints (one is always written at the end)", 10_000)
     run_dir: str = doc("output folder; empty means runs/<algo>-<env>-<time>", "")
     resume: str = doc("a run folder to continue from its latest checkpoint", "")

@@ -18,6 +18,8 @@ class Progress:
     wall_time_s: float = 0.0
     eval_return_mean: float = float("nan")
     eval_return_std: float = float("nan")
+    eval_return_stderr: float = float("nan")
+    eval_seed: int = -1  # the seed of the last evaluation's envs: eval of this checkpoint draws the same episodes
     last_eval_frames: int = 0
     last_checkpoint_frames: int = 0
     last_log_frames: int = 0

@@ -34,7 +34,7 @@ from omegaconf import OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
-from collectors.envs import CollectionShape, EnvInfo, inspect_env, make_env
+from collectors.envs import CollectionShape, EnvInfo, Render, inspect_env, make_env
 from collectors.factory import START_CPU_S, startup_estimate_s
 from collectors.rate_limiter import RateLimiter
 from collectors.replay import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since
@@ -43,13 +43,14 @@ from collectors.workers import Workers, start_workers
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
-from pipeline.evaluation import evaluate
+from pipeline.evaluation import EVAL_SEED, evaluate
 from pipeline.learner import check_writes_priority, policy_lag
 from pipeline.machine import cores as machine_cores
 from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
+from pipeline.video import TENSORBOARD_EVERY, TENSORBOARD_FRAMES, TENSORBOARD_SIZE, VideoError, check_renders, require_extra
 
 log = logging.getLogger("offpolicy")
 
@@ -170,8 +171,7 @@ class TrainingRun:
             frames=self.progress.frames, updates=self.learner.updates,
         )
         self.eval_policy = copy.deepcopy(self.policy)
-        self.eval_env = make_env(cfg.env, cfg.eval_episodes)
-        self.eval_env.set_seed(cfg.seed + 10_000)
+        self.eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg))
         self.logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
         self.fault_dir = run_dir / "faults"
         shutil.rmtree(self.fault_dir, ignore_errors=True)
@@ -394,6 +394,9 @@ class TrainingRun:
             **{k: v for k, v in stats.items() if k not in ("worker_restarts", "worker_failures")},
             "eval_return_mean": progress.eval_return_mean,
             "eval_return_std": progress.eval_return_std,
+            "eval_return_stderr": progress.eval_return_stderr,
+            "eval_episodes": cfg.eval_episodes,
+            "eval_seed": progress.eval_seed,
             "policy_version": learner.version,
             "buffer_size": len(self.replay_buffer),
             "frames_lost_on_resume": self.lost_on_resume,
@@ -409,13 +412,21 @@ class TrainingRun:
         }
 
     def _evaluate(self) -> None:
-        progress = self.progress
+        """The same seeds at every evaluation, recorded: ``offpolicy eval`` of the checkpoint
+        written with it draws the same episodes, and gets the same figure."""
+        progress, video = self.progress, self.cfg.logger.video
         self.learner.load_actor(self.eval_policy.module[0])
-        mean, std = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000)
-        progress.eval_return_mean, progress.eval_return_std = mean, std
+        seed = self.cfg.seed + EVAL_SEED
+        result = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000, seed=seed,
+                          record=int(video), every=TENSORBOARD_EVERY)
+        progress.eval_return_mean, progress.eval_return_std = result.mean, result.std
+        progress.eval_return_stderr, progress.eval_seed = result.stderr, seed
         progress.last_eval_frames = progress.frames
-        self.logger.log_scalar("eval/return_mean", mean, step=progress.frames)
-        self.logger.log_scalar("eval/return_std", std, step=progress.frames)
+        self.logger.log_scalar("eval/return_mean", result.mean, step=progress.frames)
+        self.logger.log_scalar("eval/return_std", result.std, step=progress.frames)
+        if video and result.frames[0]:
+            clip = torch.from_numpy(np.stack(result.frames[0][:TENSORBOARD_FRAMES])).permute(0, 3, 1, 2)
+            self.logger.log_video("eval/video", clip.unsqueeze(0), step=progress.frames, fps=result.fps)
 
     def _checkpoint(self) -> Path:
         """Written under the buffer's write lock: no worker writes while the buffer is copied, so the
@@ -428,6 +439,18 @@ class TrainingRun:
             saved = {**asdict(self.progress), "frames": frames, "updates": self.learner.updates}
             return self.checkpointer.save(frames, {"learner": self.learner.state_dict(), "progress": saved},
                                           self.replay_buffer)
+
+
+def _video_render(cfg: TrainConfig) -> Render | None:
+    """With ``logger.video``, evaluation envs that render, checked to render before any worker starts."""
+    if not cfg.logger.video:
+        return None
+    try:
+        require_extra("moviepy")
+        check_renders(cfg.env, TENSORBOARD_SIZE)
+    except VideoError as err:
+        raise ConfigError(f"logger.{err}") from None  # "logger.video: ..."
+    return Render(TENSORBOARD_SIZE)
 
 
 def _restore(checkpoint: Checkpoint, learner, replay_buffer, policy) -> Progress:

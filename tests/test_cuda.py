@@ -24,7 +24,7 @@ from collectors.replay import BatchesAhead, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, rng_state, set_rng_state
 from pipeline.config import compose
-from pipeline.evaluate_run import evaluate_run
+from pipeline.api import evaluate
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 CUDA = torch.device("cuda")
@@ -111,8 +111,8 @@ def test_training_with_cuda_graphs_and_its_evaluation(tmp_path):
     summary = run(tmp_path, "device=cuda", "compile=true", "cuda_graphs=true", "total_frames=1200", "eval_every=600")
     assert summary["exit_code"] == 0 and summary["updates"] >= 700 and summary["policy_version"] >= 7, summary
     assert not children()
-    mean, _, episodes, _ = evaluate_run(Path(summary["run_dir"]), 1)  # on the CPU, without graphs
-    assert episodes == 1 and mean == mean
+    result = evaluate(Path(summary["run_dir"]), 1)  # on the CPU, without graphs
+    assert len(result.returns) == 1 and result.mean == result.mean
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])

@@ -154,8 +154,8 @@ def test_an_evaluation_side_by_side_counts_each_envs_first_episode():
     torch.manual_seed(0)
     env = make_env("Hopper-v5", 3)
     policy = exploration_policy(make_tanh_normal_actor(11, env.action_spec_unbatched, 32), env.action_spec_unbatched, True)
-    env.set_seed(7)
-    mean, std = evaluate(policy, env, 1000)
+    result = evaluate(policy, env, 1000, seed=7)
+    mean, std = result.mean, result.std
     alone = []
     for seed in (7, 8, 9):  # a vector env seeded s seeds its envs s, s + 1, ...
         single = make_env("Hopper-v5")

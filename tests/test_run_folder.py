@@ -19,8 +19,28 @@ from helpers import children, finish, launch, run, stderr_of, wait_for_claims
 from collectors.replay import make_replay_buffer
 from pipeline.checkpoint import MANIFEST, Checkpointer, UnsafeCheckpoint, restore_buffer
 from pipeline.cli import main
+from pipeline.config import ConfigError
+from pipeline.policy import RunError, load_policy
 
 MARKER_NAME = "pwned"
+#: Everything that reads a run folder: each refuses a crafted one alike.
+READERS = ["eval", "export", "load_policy", "resume"]
+
+
+def _attempt(command: str, run_dir: Path, capsys, *extra: str) -> tuple[int, str]:
+    """``command`` on ``run_dir`` (``extra``: the modules vouched for): its exit code and stderr,
+    or for the Python API's ``load_policy``, 2 and the message of the error it raises."""
+    if command == "load_policy":
+        try:
+            load_policy(run_dir, imports=extra)
+        except (RunError, ConfigError) as err:
+            return 2, str(err)
+        return 0, ""
+    args = {"eval": ["eval", str(run_dir), "--episodes", "1"],
+            "export": ["export", str(run_dir), "--format", "pt2", "--out", str(run_dir.parent / "exported.pt2")],
+            "resume": ["train", f"resume={run_dir}", "total_frames=1600"]}[command]
+    code = main([*args, *extra])
+    return code, capsys.readouterr().err.strip()
 
 
 class _Payload:
@@ -81,16 +101,15 @@ def test_the_stdout_line_is_strict_json(monkeypatch, capsys):
     assert _strict(out[0]) == {"frames": 10, "updates": 0, "wall_time_s": 1.0, "eval_return_mean": None}
 
 
-@pytest.mark.parametrize("command", ["eval", "resume"])
+@pytest.mark.parametrize("command", READERS)
 def test_a_crafted_state_never_runs(run_dir, tmp_path, capsys, command):
     marker = tmp_path / MARKER_NAME
     for checkpoint in Checkpointer(run_dir / "checkpoints").complete():
         torch.save({"learner": _Payload(marker), "progress": {}, "rng": {}}, checkpoint / "state.pt")
         _rewrite_manifest(checkpoint, "state.pt")
     before = _tree(run_dir)
-    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip()
+    code, err = _attempt(command, run_dir, capsys)
+    assert code == 2
     assert len(err.splitlines()) == 1 and "state.pt holds more than tensors" in err and "refused" in err, err
     assert not marker.exists()
     assert _tree(run_dir) == before
@@ -98,26 +117,21 @@ def test_a_crafted_state_never_runs(run_dir, tmp_path, capsys, command):
 
 @pytest.mark.parametrize("part, value", [("progress", {"frames": "many"}), ("progress", {"shell": 1}),
                                          ("learner", {"loss": 3}), ("rng", {"torch": "seed"})])
-@pytest.mark.parametrize("command", ["eval", "resume"])
+@pytest.mark.parametrize("command", READERS)
 def test_a_forged_state_of_plain_values_is_one_line(run_dir, capsys, command, part, value):
     """Tensors and plain values in the wrong places, with a manifest rewritten to match."""
     for checkpoint in Checkpointer(run_dir / "checkpoints").complete():
         state = torch.load(checkpoint / "state.pt", weights_only=True)
         torch.save({**state, part: value}, checkpoint / "state.pt")
         _rewrite_manifest(checkpoint, "state.pt")
-    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
-    code = main(args)
-    err = capsys.readouterr().err.strip()
-    if command == "eval" and part == "progress":  # eval reads the actor only
-        assert code == 0, err
-        return
+    code, err = _attempt(command, run_dir, capsys)
     # a generator's state is checked as the file is verified: the checkpoint counts as damaged
     said = "verifies" if part == "rng" else "not of the form offpolicy writes"
     assert code == 2 and len(err.splitlines()) == 1 and said in err, err
 
 
 @pytest.mark.parametrize("key", ["loss", "env"])
-@pytest.mark.parametrize("command", ["eval", "resume"])
+@pytest.mark.parametrize("command", READERS)
 def test_a_module_shipped_with_the_run_folder_is_imported_only_when_vouched_for(
     run_dir, tmp_path, capsys, monkeypatch, command, key
 ):
@@ -132,14 +146,11 @@ def test_a_module_shipped_with_the_run_folder_is_imported_only_when_vouched_for(
     assert line in saved.read_text()
     saved.write_text(saved.read_text().replace(line, f"{key}: {value}"))
     before = _tree(run_dir)
-    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and f"give {key}={value} to import it" in err, err
+    code, err = _attempt(command, run_dir, capsys)
+    assert code == 2 and len(err.splitlines()) == 1 and f"give {key}={value} to import it" in err, err
     assert not marker.exists()
     assert _tree(run_dir) == before
-    vouched = ["--episodes", "1", f"{key}={value}"] if command == "eval" else [f"{key}={value}"]
-    main([*args, *vouched])  # vouched for: imported (a module of no loss, of no env: refused next)
+    _attempt(command, run_dir, capsys, f"{key}={value}")  # vouched for: imported (a module of no loss, of no env: refused next)
     assert marker.exists()
 
 
@@ -158,16 +169,13 @@ def test_a_resume_refused_on_a_setting_keeps_the_runs_config(run_dir, capsys):
     assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
 
 
-@pytest.mark.parametrize("command", ["eval", "resume"])
+@pytest.mark.parametrize("command", READERS)
 def test_a_garbled_config_or_a_missing_env_is_one_line(run_dir, capsys, command):
-    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
-    assert main([*args, "env=NoSuchEnv-v0"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "NoSuchEnv-v0" in err, err
+    code, err = _attempt(command, run_dir, capsys, "env=NoSuchEnv-v0")
+    assert code == 2 and len(err.splitlines()) == 1 and "NoSuchEnv-v0" in err, err
     (run_dir / "config.yaml").write_text("env: [")
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "config.yaml' does not read" in err, err
+    code, err = _attempt(command, run_dir, capsys)
+    assert code == 2 and len(err.splitlines()) == 1 and "config.yaml' does not read" in err, err
 
 
 def test_a_run_trained_on_ray_evaluates_where_ray_is_absent(run_dir, capsys, monkeypatch):
@@ -192,16 +200,15 @@ def test_a_new_run_never_writes_over_a_folder_that_is_not_a_run(tmp_path, capsys
     assert _tree(folder) == before
 
 
-@pytest.mark.parametrize("command", ["eval", "resume"])
+@pytest.mark.parametrize("command", READERS)
 def test_a_pickle_dropped_into_the_buffer_folder_is_refused(run_dir, tmp_path, capsys, command):
     """TorchRL's ``rb.loads`` would unpickle ``prefetch.pkl``; a file offpolicy does not write
     refuses the whole folder, even where the checkpoint before is intact."""
     marker = tmp_path / MARKER_NAME
     latest = Checkpointer(run_dir / "checkpoints").latest()
     torch.save(_Payload(marker), latest / "buffer" / "prefetch.pkl")
-    args = ["eval", str(run_dir)] if command == "eval" else ["train", f"resume={run_dir}", "total_frames=1600"]
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip()
+    code, err = _attempt(command, run_dir, capsys)
+    assert code == 2
     assert len(err.splitlines()) == 1 and "buffer/prefetch.pkl" in err and "refused" in err, err
     assert not marker.exists()
 
@@ -324,7 +331,7 @@ def test_missing_folders_and_the_checkpoint_eval_used_are_named(run_dir, tmp_pat
     assert main(["eval", str(tmp_path / "nowhere")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert main(["eval", str(run_dir), "--episodes", "1"]) == 0
-    assert f"(checkpoint {Checkpointer(run_dir / 'checkpoints').latest()})" in capsys.readouterr().out
+    assert f"checkpoint {Checkpointer(run_dir / 'checkpoints').latest()} at 1200 frames" in capsys.readouterr().out
 
 
 @pytest.mark.slow  # the counts across a resume are also in test_pipeline.py, the signals in test_reliability.py
