@@ -92,7 +92,7 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int, seed: i
             running &= ~td.get(("next", "done")).reshape(envs)
             if not running.any():
                 break
-            if step % every == 0:
+            if step % every == 0 and step < max_steps:  # a frame for each state an action is taken in
                 _render(renderers, running, frames)
             td = td_next
     fps = float(renderers[0].metadata.get("render_fps") or 30) / every if renderers else 30.0

@@ -50,7 +50,7 @@ from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
-from pipeline.video import TENSORBOARD_EVERY, TENSORBOARD_FRAMES, TENSORBOARD_SIZE, VideoError, check_renders, require_extra
+from pipeline.video import TENSORBOARD_EVERY, TENSORBOARD_FRAMES, TENSORBOARD_SIZE, VideoError, check_renders, require_extra, thumbnails
 
 log = logging.getLogger("offpolicy")
 
@@ -425,7 +425,7 @@ class TrainingRun:
         self.logger.log_scalar("eval/return_mean", result.mean, step=progress.frames)
         self.logger.log_scalar("eval/return_std", result.std, step=progress.frames)
         if video and result.frames[0]:
-            clip = torch.from_numpy(np.stack(result.frames[0][:TENSORBOARD_FRAMES])).permute(0, 3, 1, 2)
+            clip = torch.from_numpy(thumbnails(result.frames[0][:TENSORBOARD_FRAMES], TENSORBOARD_SIZE)).permute(0, 3, 1, 2)
             self.logger.log_video("eval/video", clip.unsqueeze(0), step=progress.frames, fps=result.fps)
 
     def _checkpoint(self) -> Path:
@@ -446,7 +446,7 @@ def _video_render(cfg: TrainConfig) -> Render | None:
     if not cfg.logger.video:
         return None
     try:
-        require_extra("moviepy")
+        require_extra("moviepy", "PIL")
         check_renders(cfg.env, TENSORBOARD_SIZE)
     except VideoError as err:
         raise ConfigError(f"logger.{err}") from None  # "logger.video: ..."

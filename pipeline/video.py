@@ -83,6 +83,19 @@ def labelled(frames: list[np.ndarray], text) -> list[np.ndarray]:
     return out
 
 
+def thumbnails(frames: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    """The frames shrunk to fit ``size`` (width, height), as one (T, H, W, 3) array: for an env
+    that renders at its own size only."""
+    from PIL import Image
+
+    height, width = frames[0].shape[:2]
+    if width <= size[0] and height <= size[1]:
+        return np.stack(frames)
+    scale = min(size[0] / width, size[1] / height)
+    shape = (max(1, round(width * scale)), max(1, round(height * scale)))
+    return np.stack([np.asarray(Image.fromarray(f).resize(shape, Image.BILINEAR)) for f in frames])
+
+
 def write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> None:
     """An H.264 MP4 (yuv420p, which every player reads: even sizes, padded if need be)."""
     import imageio.v2 as imageio
