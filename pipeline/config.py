@@ -116,7 +116,7 @@ class LoggerConfig:
     log_every: int = doc("frames between two tensorboard writes of training scalars", 1000)
     progress: bool = doc("show the progress bar", True)
     video: bool = doc(
-        "log one episode of each evaluation to tensorboard as a video (160 × 160, every 4th step, at most 250 "
+        "log one episode of each evaluation to tensorboard as a video (160 × 160, every 4th step, at most 100 "
         "frames; needs the video extra and, for MuJoCo, EGL or OSMesa)", False
     )
 

@@ -56,7 +56,7 @@ def one_thread():
 
 
 def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int, seed: int | None = None,
-             record: int = 0, every: int = 1) -> Evaluation:
+             record: int = 0, every: int = 1, max_frames: int | None = None) -> Evaluation:
     """The undiscounted return of the first episode of each of ``env``'s envs.
 
     The episodes run side by side in one vector env (``make_env(env_id, episodes)``): one policy
@@ -68,8 +68,8 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int, seed: i
 
     ``seed`` seeds the envs first (env i with seed + i), so that the same seed, episode count and
     weights give the same returns. The ``record`` first envs are rendered every ``every`` steps
-    of their episode, from its first state to the one its last action is taken in (the env is
-    built with ``render_mode="rgb_array"``).
+    of their episode, from its first state to the one its last action is taken in, up to
+    ``max_frames`` frames (the env is built with ``render_mode="rgb_array"``).
     """
     if seed is not None:
         env.set_seed(seed)
@@ -78,10 +78,11 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int, seed: i
     returns = torch.zeros(envs)
     running = torch.ones(envs, dtype=torch.bool)
     frames: list[list[np.ndarray]] = [[] for _ in renderers]
+    cap = max_frames or max_steps + 1
     rewards: list[list[float]] = [[] for _ in renderers]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC), one_thread():
         td = env.reset()
-        _render(renderers, running, frames)
+        _render(renderers, running, frames, cap)
         for step in range(1, max_steps + 1):
             td, td_next = env.step_and_maybe_reset(policy(td))
             reward = td.get(("next", "reward")).reshape(envs)
@@ -93,7 +94,7 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, max_steps: int, seed: i
             if not running.any():
                 break
             if step % every == 0 and step < max_steps:  # a frame for each state an action is taken in
-                _render(renderers, running, frames)
+                _render(renderers, running, frames, cap)
             td = td_next
     fps = float(renderers[0].metadata.get("render_fps") or 30) / every if renderers else 30.0
     return Evaluation([float(r) for r in returns], frames, rewards, fps)
@@ -105,8 +106,8 @@ def rendered_envs(env: EnvBase) -> list:
     return list(getattr(inner, "envs", [inner]))
 
 
-def _render(renderers: list, running: torch.Tensor, frames: list[list[np.ndarray]]) -> None:
-    """A frame of each recorded env whose first episode is still running."""
+def _render(renderers: list, running: torch.Tensor, frames: list[list[np.ndarray]], cap: int) -> None:
+    """A frame of each recorded env whose first episode is still running, ``cap`` at most."""
     for i, gym_env in enumerate(renderers):
-        if running[i]:
+        if running[i] and len(frames[i]) < cap:
             frames[i].append(gym_env.render())

@@ -418,14 +418,14 @@ class TrainingRun:
         self.learner.load_actor(self.eval_policy.module[0])
         seed = self.cfg.seed + EVAL_SEED
         result = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000, seed=seed,
-                          record=int(video), every=TENSORBOARD_EVERY)
+                          record=int(video), every=TENSORBOARD_EVERY, max_frames=TENSORBOARD_FRAMES)
         progress.eval_return_mean, progress.eval_return_std = result.mean, result.std
         progress.eval_return_stderr, progress.eval_seed = result.stderr, seed
         progress.last_eval_frames = progress.frames
         self.logger.log_scalar("eval/return_mean", result.mean, step=progress.frames)
         self.logger.log_scalar("eval/return_std", result.std, step=progress.frames)
         if video and result.frames[0]:
-            clip = torch.from_numpy(thumbnails(result.frames[0][:TENSORBOARD_FRAMES], TENSORBOARD_SIZE)).permute(0, 3, 1, 2)
+            clip = torch.from_numpy(thumbnails(result.frames[0], TENSORBOARD_SIZE)).permute(0, 3, 1, 2)
             self.logger.log_video("eval/video", clip.unsqueeze(0), step=progress.frames, fps=result.fps)
 
     def _checkpoint(self) -> Path:

@@ -20,8 +20,9 @@ from collectors.guard import described
 #: What each part of the ``video`` extra is for.
 VIDEO_EXTRA = {"imageio": "MP4 files", "imageio_ffmpeg": "MP4 files", "PIL": "the return burned in",
                "moviepy": "tensorboard videos"}
-#: Evaluation videos in tensorboard: small frames, every 4th step, at most this many frames.
-TENSORBOARD_SIZE, TENSORBOARD_EVERY, TENSORBOARD_FRAMES = (160, 160), 4, 250
+#: Evaluation videos in tensorboard: small frames, every 4th step, at most this many frames (a
+#: software-rendered MuJoCo frame costs about 0.1 s on 2 cores: docs/results/video-cost-2026-12-23.md).
+TENSORBOARD_SIZE, TENSORBOARD_EVERY, TENSORBOARD_FRAMES = (160, 160), 4, 100
 
 
 class VideoError(ValueError):
@@ -38,11 +39,12 @@ def require_extra(*modules: str) -> None:
 def check_renders(env_id: str, size: tuple[int, int] | None = None) -> None:
     """One frame of ``env_id`` rendered offscreen, or ``VideoError`` saying why not.
 
-    Sets ``MUJOCO_GL=egl`` when neither it nor a display is set: gymnasium would try GLFW
-    first, which needs a display.
+    Without a display, sets ``MUJOCO_GL=egl`` where unset (gymnasium would try GLFW first, which
+    needs one) and SDL's drivers to its dummy ones (classic control draws with pygame).
     """
-    if not os.environ.get("MUJOCO_GL") and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "egl"
+    if not os.environ.get("DISPLAY"):
+        for name, value in (("MUJOCO_GL", "egl"), ("SDL_VIDEODRIVER", "dummy"), ("SDL_AUDIODRIVER", "dummy")):
+            os.environ.setdefault(name, value)
     try:
         env = Render(size).make(env_id)
     except gym.error.Error as err:
