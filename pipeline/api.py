@@ -26,12 +26,18 @@ __all__ = ["EvalResult", "Policy", "RunError", "evaluate", "export_policy", "loa
 
 
 def overrides_of(config: list[str] | dict | None) -> list[str]:
-    """``key=value`` strings from a list of them or a dict of dotted keys (``{"algo.lr": 1e-3}``)."""
+    """``key=value`` strings from a list of them, or from a dict of dotted keys or nested dicts
+    (``{"algo.lr": 1e-3}`` or ``{"algo": {"lr": 1e-3}}``; ``{"algo": "td3"}`` picks the group's option)."""
     if config is None:
         return []
     if isinstance(config, dict):
-        return [f"{key}={json.dumps(value) if isinstance(value, (bool, type(None))) else value}"
-                for key, value in config.items()]
+        flat = []
+        for key, value in config.items():
+            if isinstance(value, dict):
+                flat += [f"{key}.{inner}" for inner in overrides_of(value)]
+            else:
+                flat.append(f"{key}={json.dumps(value) if isinstance(value, (bool, type(None))) else value}")
+        return flat
     if isinstance(config, str) or not all(isinstance(o, str) for o in config):
         raise ConfigError("overrides: a list of 'key=value' strings or a dict")
     return list(config)
@@ -44,7 +50,7 @@ def train(config: list[str] | dict | None = None) -> dict:
     Raises:
         ConfigError: a bad setting, env or run folder, in one line, before any worker starts.
     """
-    from pipeline.train import train as train_run
+    from pipeline.training import train as train_run
 
     overrides = overrides_of(config)
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), "")

@@ -618,7 +618,7 @@ def bench_end_to_end(
     the last batches, which the learner trains with the workers stopped: the learner alone and
     Stable-Baselines3 are timed after their warm-up too."""
     from pipeline.config import CollectorConfig, compose
-    from pipeline.train import train
+    from pipeline.training import train
 
     shape = [f"collector.workers={workers}"] if workers else []
     if envs_per_worker:

@@ -65,7 +65,7 @@ def _main(argv: list[str]) -> int:
 
 def _train(overrides: list[str]) -> int:
     from pipeline.api import train
-    from pipeline.train import strict_json
+    from pipeline.training import strict_json
 
     try:
         summary = train(overrides)

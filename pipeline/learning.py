@@ -242,7 +242,7 @@ def _leaves(tree: dict, prefix: str = ""):
 def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
     """One run, resumed from its latest checkpoint when an earlier attempt was interrupted; its exit code."""
     from pipeline.checkpoint import Checkpointer
-    from pipeline.train import train
+    from pipeline.training import train
 
     if Checkpointer(run_dir / "checkpoints").latest() is not None:
         try:

@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 
 from pipeline.config import compose
-from pipeline.train import train
+from pipeline.training import train
 
 TESTS = Path(__file__).resolve().parent
 SUMMARY_KEYS = {

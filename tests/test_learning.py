@@ -62,10 +62,10 @@ def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path,
 
 
 def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, monkeypatch):
-    import pipeline.train
+    import pipeline.training
 
     seen = []
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append(
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: seen.append(
         (cfg.env, cfg.seed, cfg.total_frames, cfg.init_random_frames, cfg.checkpoint_every)) or {"exit_code": 0})
     assert main(["learning", "--grid", "mujoco-suite", "--algos", "sac", "--out", str(tmp_path)]) == 0
     assert seen == [
@@ -87,10 +87,10 @@ def test_seeds_evaluated_at_different_frames_share_one_curve():
 
 @pytest.mark.parametrize("code", [130, 143, 129])  # Ctrl-C, SIGTERM, SIGHUP
 def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch, code):
-    import pipeline.train
+    import pipeline.training
 
     calls = []
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": code})
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": code})
     argv = ["learning", "--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0,1", "--frames", "2000",
             "--out", str(tmp_path / "learning")]
     assert main(argv) == code
@@ -101,10 +101,10 @@ def test_an_interrupted_run_stops_the_learning_grid(tmp_path, monkeypatch, code)
                                      '{"exit_code": 0, "frames": "2000", "eval_return_mean": 1, '
                                      '"wall_time_s": 1, "env_frames_per_s": 1}'])
 def test_a_damaged_summary_is_a_run_to_train_again_not_a_crash(tmp_path, monkeypatch, summary):
-    import pipeline.train
+    import pipeline.training
 
     calls = []
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": 130})
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: calls.append(cfg.seed) or {"exit_code": 130})
     out = tmp_path / "learning"
     (out / "Pendulum-v1" / "sac-seed0").mkdir(parents=True)
     (out / "Pendulum-v1" / "sac-seed0" / "summary.json").write_text(summary)
@@ -114,10 +114,10 @@ def test_a_damaged_summary_is_a_run_to_train_again_not_a_crash(tmp_path, monkeyp
 
 
 def test_algo_overrides_reach_only_their_algo_and_a_run_of_other_settings_is_not_reused(tmp_path, monkeypatch, capsys):
-    import pipeline.train
+    import pipeline.training
 
     seen = []
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append((cfg.algo.name, cfg.algo.lr)) or {"exit_code": 0})
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: seen.append((cfg.algo.name, cfg.algo.lr)) or {"exit_code": 0})
     argv = ["learning", "--envs", "InvertedPendulum-v5", "--algos", "sac,td3", "--seeds", "0", "--frames", "2000",
             "--out", str(tmp_path)]
     assert main(argv) == 0
@@ -206,9 +206,9 @@ def test_compare_puts_grids_side_by_side(tmp_path, capsys):
     ("seeds: [0]\nenvs:\n  Pendulum-v1: {frames: 2000, targets: -200}\n", "envs.Pendulum-v1.targets"),
 ])
 def test_a_bad_grid_file_is_one_line_before_any_run(tmp_path, capsys, monkeypatch, text, culprit):
-    import pipeline.train
+    import pipeline.training
 
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: pytest.fail("a run started"))
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: pytest.fail("a run started"))
     (tmp_path / "grid.yaml").write_text(text)
     with pytest.raises(SystemExit) as exit:
         main(["learning", "--grid", str(tmp_path / "grid.yaml"), "--algos", "sac", "--out", str(tmp_path / "out")])
@@ -218,10 +218,10 @@ def test_a_bad_grid_file_is_one_line_before_any_run(tmp_path, capsys, monkeypatc
 
 
 def test_a_grid_with_only_its_optional_keys_left_out_runs(tmp_path, monkeypatch):
-    import pipeline.train
+    import pipeline.training
 
     seen = []
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: seen.append(cfg.seed) or {"exit_code": 130})
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: seen.append(cfg.seed) or {"exit_code": 130})
     (tmp_path / "grid.yaml").write_text("envs:\n  Pendulum-v1: {frames: 2000, seeds: [3]}\n")
     assert main(["learning", "--grid", str(tmp_path / "grid.yaml"), "--algos", "sac", "--out", str(tmp_path / "out")]) == 130
     assert seen == [3]

@@ -17,12 +17,13 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from collectors.envs import Render, inspect_env, make_env
-from helpers import run
-from pipeline import evaluate, export_policy, load_policy
+from helpers import FAST, run
+from pipeline import evaluate, export_policy, load_policy, train
 from pipeline.builder import make_learner, make_loss
 from pipeline.checkpoint import Checkpointer, load_state
 from pipeline.cli import main
 from pipeline.config import compose
+from pipeline.config import ConfigError
 from pipeline.policy import RunError
 
 
@@ -31,12 +32,24 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     """A short finished run of each algo on Pendulum-v1, past its first updates, evaluated at the end."""
     root = tmp_path_factory.mktemp("policies")
     out = {}
-    for algo in ("sac", "td3", "ddpg"):
-        summary = run(root, f"algo={algo}", "total_frames=1000", "collector.workers=1", "eval_every=100000",
-                      "eval_episodes=4", name=algo)
+    for algo in ("sac", "td3", "ddpg"):  # through the Python API, its overrides a list and a dict
+        summary = train({**dict(o.split("=", 1) for o in FAST), "algo": algo, "run_dir": str(root / algo),
+                         "total_frames": 1000, "collector": {"workers": 1}, "eval_every": 100000, "eval_episodes": 4})
         assert summary["exit_code"] == 0 and summary["updates"] > 300, summary
         out[algo] = Path(summary["run_dir"])
     return out
+
+
+def test_the_python_api_refuses_as_the_command_line_does(tmp_path):
+    with pytest.raises(ConfigError, match="algo.lr"):
+        train({"algo": {"lr": -1.0}, "run_dir": str(tmp_path / "r")})
+    with pytest.raises(ConfigError, match="nosuch"):
+        train(["nosuch=1"])
+    with pytest.raises(ConfigError, match="env: unknown gymnasium id 'NoSuchEnv-v0'"):
+        train({"env": "NoSuchEnv-v0"})
+    with pytest.raises(RunError, match="does not exist"):
+        evaluate(tmp_path / "nowhere")
+    assert not list(tmp_path.iterdir())
 
 
 def _held_out(env_id: str, n: int = 500) -> np.ndarray:

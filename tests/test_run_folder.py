@@ -91,11 +91,11 @@ def run_dir(trained, tmp_path) -> Path:
 
 def test_the_stdout_line_is_strict_json(monkeypatch, capsys):
     """A figure never measured (a run stopped before its first evaluation) prints as null."""
-    import pipeline.train
+    import pipeline.training
 
     summary = {"frames": 10, "updates": 0, "wall_time_s": 1.0, "eval_return_mean": float("nan"), "run_dir": "r",
                "checkpoint": "c", "error": "", "stopped_by": "SIGTERM", "exit_code": 143}
-    monkeypatch.setattr(pipeline.train, "train", lambda cfg: summary)
+    monkeypatch.setattr(pipeline.training, "train", lambda cfg: summary)
     assert main(["train", "total_frames=2000"]) == 143
     out = capsys.readouterr().out.splitlines()
     assert _strict(out[0]) == {"frames": 10, "updates": 0, "wall_time_s": 1.0, "eval_return_mean": None}
