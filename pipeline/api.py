@@ -3,15 +3,17 @@ configuration and the one-line errors of the command line, which is a shell over
 
     from pipeline import train, evaluate, load_policy
 
-    summary = train({"env": "Pendulum-v1", "total_frames": 6000})   # or ["env=Pendulum-v1", ...]
-    result = evaluate(summary["run_dir"])                           # the run's own last figure
-    policy = load_policy(summary["run_dir"])
-    action = policy(observation)                                    # numpy in, numpy out
+    if __name__ == "__main__":  # the workers are spawned: they import this script again
+        summary = train({"env": "Pendulum-v1", "total_frames": 6000})   # or ["env=Pendulum-v1", ...]
+        result = evaluate(summary["run_dir"])                           # the run's own last figure
+        policy = load_policy(summary["run_dir"])
+        action = policy(observation)                                    # numpy in, numpy out
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +54,11 @@ def train(config: list[str] | dict | None = None) -> dict:
     """
     from pipeline.training import train as train_run
 
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        # A spawned worker runs the importing script's top level again before it starts: a
+        # script that calls train() there would start a run in every worker.
+        raise ConfigError("train: called while a worker process imports the script that calls it; "
+                          "call it under `if __name__ == \"__main__\":`")
     overrides = overrides_of(config)
     resume = next((o.split("=", 1)[1] for o in overrides if o.startswith("resume=")), "")
     if resume:
