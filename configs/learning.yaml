@@ -26,6 +26,7 @@ envs:
     frames: 100000
     targets: {sac: 5000, td3: 5000, ddpg: null}  # null: report only
     references: "TD3 paper: 5514 at 100k; SAC v2 paper ~11250 at 1M; CleanRL 9635 at 1M (v4)"
+    reference_curves: {tianshou_sac: HalfCheetah, td3_paper_td3: HalfCheetah}  # configs/references.json
     overrides:
       - init_random_frames=10000  # both papers' MuJoCo setup: 1e4 uniform warm-up frames
     algo_overrides:

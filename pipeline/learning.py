@@ -12,6 +12,7 @@ continues where it stopped. Ctrl-C, SIGTERM or SIGHUP stop the whole grid. Resul
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import statistics
@@ -174,7 +175,7 @@ def _valid_seeds(seeds) -> bool:
 
 #: An env entry's optional keys, their kinds and what their absence means.
 _ENV_KEYS = {"overrides": (list, []), "algo_overrides": (dict, {}), "targets": (dict, {}), "references": (str, ""),
-             "reference_lines": (dict, {})}
+             "reference_lines": (dict, {}), "reference_curves": (dict, {}), "report_at": (list, [])}
 
 
 def _grid_problem(grid) -> str:
@@ -192,7 +193,29 @@ def _grid_problem(grid) -> str:
         for key, (kind, default) in _ENV_KEYS.items():
             if not isinstance(spec.setdefault(key, default), kind):
                 return f"envs.{env}.{key} is not a {kind.__name__}"
+        for name, curve in spec["reference_curves"].items():
+            if curve not in reference_curves().get(name, {}).get("curves", {}):
+                return f"envs.{env}.reference_curves: {name}: {curve} is not a curve of {REFERENCES.name}"
     return ""
+
+
+#: Published seed-mean curves (their sources and measures inside), drawn beside ours.
+REFERENCES = CONFIG_DIR / "references.json"
+
+
+@functools.cache
+def reference_curves() -> dict:
+    """``configs/references.json``: per reference its label, ``frames_offset`` and curves of
+    [step, mean, std]."""
+    return {k: v for k, v in json.loads(REFERENCES.read_text()).items() if not k.startswith("_")}
+
+
+def reference_at(name: str, curve: str, frames: int) -> float:
+    """A reference's seed-mean return at ``frames`` environment frames (its own measure),
+    interpolated between its evaluations."""
+    ref = reference_curves()[name]
+    points = np.array(ref["curves"][curve])
+    return float(np.interp(frames - ref["frames_offset"], points[:, 0], points[:, 1]))
 
 
 def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:
@@ -268,22 +291,34 @@ def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None)
     }
 
 
-def eval_curve(run_dir: Path) -> list[tuple[int, float]]:
-    """The run's deterministic evaluations as (frames, mean return), read from its tensorboard
-    file once and kept beside it in ``eval_curve.json``: a run folder without its tensorboard
-    files (the documented runs) still reports. A file that is not such a list is not trusted:
-    the tensorboard file is read again."""
+def eval_curve(run_dir: Path) -> list[tuple[int, float, float | None]]:
+    """The run's deterministic evaluations as (frames, mean return, training seconds so far),
+    read from its tensorboard file once and kept beside it in ``eval_curve.json``: a run folder
+    without its tensorboard files (the documented runs) still reports. A file that is not such a
+    list is not trusted: the tensorboard file is read again.
+
+    The seconds are the run's ``eval/wall_time_s`` (every session's time, none of the pauses
+    between them); a run that did not log it gets its events' clock since its first event, and
+    a file of (frames, return) pairs none."""
     saved = run_dir / EVAL_CURVE
     try:
         curve = json.loads(saved.read_text())
+        timed = (run_dir / "tb").is_dir()  # a file of pairs is read again where the times can be
         if isinstance(curve, list) and all(
-            isinstance(p, list) and len(p) == 2 and isinstance(p[0], int) and isinstance(p[1], (int, float)) for p in curve
+            isinstance(p, list) and len(p) in ((3,) if timed else (2, 3)) and isinstance(p[0], int)
+            and isinstance(p[1], (int, float)) and (len(p) == 2 or isinstance(p[2], (int, float, type(None)))) for p in curve
         ):
-            return [(step, float(value)) for step, value in curve]
+            return [(p[0], float(p[1]), p[2] if len(p) == 3 else None) for p in curve]
     except (OSError, ValueError):
         pass
     acc = EventAccumulator(str(run_dir / "tb")).Reload()
-    curve = [(e.step, e.value) for e in acc.Scalars("eval/return_mean")]
+    returns = acc.Scalars("eval/return_mean")
+    if "eval/wall_time_s" in acc.Tags()["scalars"]:
+        seconds = {e.step: e.value for e in acc.Scalars("eval/wall_time_s")}
+    else:
+        start = min(e.wall_time for tag in acc.Tags()["scalars"] for e in acc.Scalars(tag)[:1])
+        seconds = {e.step: e.wall_time - start for e in returns}
+    curve = [(e.step, e.value, seconds.get(e.step)) for e in returns]
     saved.write_text(json.dumps(curve))
     return curve
 
@@ -291,9 +326,9 @@ def eval_curve(run_dir: Path) -> list[tuple[int, float]]:
 def markdown_table(results: list[dict], grid: dict) -> str:
     """One row per (env, algo): mean ± std over seeds of the final return, against the target."""
     rows = [
-        "| env | algo | frames | seeds | final return, mean ± std | per seed | target | met | wall time per run "
-        "| frames/s | resumed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | algo | frames | seeds | final return, mean ± std | per seed | published, at that step | target | met "
+        "| wall time per run | frames/s | resumed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), BENCHMARKED.index(k[1])))
     for env, algo in keys:
@@ -306,12 +341,18 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         wall = statistics.fmean(r["wall_time_s"] for r in runs)
         rate = statistics.fmean(r["frames"] / r["wall_time_s"] for r in runs)  # every session of each run
         resumed = sum(1 for r in runs if r.get("resumes"))
+        published = "; ".join(
+            f"{reference_curves()[name]['label']} {reference_at(name, curve, runs[0]['frames']):.0f}"
+            for name, curve in grid["envs"][env].get("reference_curves", {}).items()
+        ) or "–"
         rows.append(
             f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
-            f"{', '.join(f'{f:.0f}' for f in finals)} | {'–' if target is None else target} | {met} | {wall / 60:.1f} min "
+            f"{', '.join(f'{f:.0f}' for f in finals)} | {published} | {'–' if target is None else target} | {met} "
+            f"| {wall / 60:.1f} min "
             f"| {rate:.0f} | {f'{resumed} of {len(runs)}' if resumed else 'no'} |"
         )
     envs = [(env, spec) for env, spec in grid["envs"].items() if any(r["env"] == env for r in results)]
+    rows += _at_steps(results, envs)
     refs = [f"- {env}: {spec['references']}" for env, spec in envs]
     changed = []
     for env, spec in envs:
@@ -322,6 +363,27 @@ def markdown_table(results: list[dict], grid: dict) -> str:
     return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
+def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
+    """The seed-mean curve's value at each step an env's ``report_at`` names, ours beside each
+    published curve's: the references' own measure, read off the same step."""
+    rows = []
+    for env, spec in envs:
+        for algo in BENCHMARKED:
+            runs = [r for r in results if (r["env"], r["algo"]) == (env, algo)]
+            if not runs or not spec["report_at"]:
+                continue
+            steps, per_seed = seed_curves([_returns(r) for r in runs])
+            for frames in spec["report_at"]:
+                if not steps[0] <= frames <= steps[-1]:
+                    continue
+                at = per_seed[:, np.searchsorted(steps, frames)] if frames in steps else [np.interp(frames, steps, c) for c in per_seed]
+                published = "; ".join(f"{reference_curves()[name]['label']} {reference_at(name, curve, frames):.0f}"
+                                      for name, curve in spec["reference_curves"].items()) or "–"
+                rows.append(f"| {env} | {algo} | {frames} | {len(runs)} | {np.mean(at):.0f} ± {np.std(at):.0f} (seed-mean "
+                            f"curve at the step) | {', '.join(f'{v:.0f}' for v in at)} | {published} | | | | | |")
+    return rows
+
+
 def compare(folders: list[Path], envs: list[str], out: Path) -> int:
     """Grids of the same envs and seeds under other settings, side by side: one table row per
     env, algo and grid, and per env one plot with a panel per algo and a line per grid."""
@@ -330,7 +392,7 @@ def compare(folders: list[Path], envs: list[str], out: Path) -> int:
         try:
             grids[folder.name] = [r for r in json.loads((folder / "results.json").read_text()) if r["env"] in envs]
             if not all(isinstance(r["algo"], str) and isinstance(r["final_return"], (int, float))
-                       and all(isinstance(f, (int, float)) and isinstance(v, (int, float)) for f, v in r["curve"])
+                       and all(isinstance(p[0], (int, float)) and isinstance(p[1], (int, float)) for p in r["curve"])
                        for r in grids[folder.name]):
                 raise ValueError("a row without its algo, final return or curve")
         except (OSError, ValueError, KeyError, TypeError) as err:
@@ -360,7 +422,7 @@ def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
     fig, axes = plt.subplots(1, len(algos), figsize=(4.5 * len(algos), 3.6), squeeze=False)
     for ax, algo in zip(axes[0], algos):
         for name, results in grids.items():
-            curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
+            curves = [_returns(r) for r in results if r["algo"] == algo]
             if curves:
                 steps, per_seed = seed_curves(curves)
                 (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({_seed_count(len(curves))})")
@@ -405,28 +467,49 @@ def seed_curves(curves: list[dict[int, float]]) -> tuple[list[int], np.ndarray]:
     return steps, np.stack([np.interp(steps, sorted(c), [c[s] for s in sorted(c)]) for c in curves])
 
 
+def _returns(result: dict) -> dict[int, float]:
+    return {p[0]: p[1] for p in result["curve"]}
+
+
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
-    """Mean evaluation return over frames per algo, the seeds' range shaded, targets dashed."""
+    """Mean evaluation return per algo over frames (the seeds' range shaded, targets dashed, the
+    references' seed-mean curves gray, their std shaded) and over training minutes."""
     plt = _pyplot() if results else None
     if plt is None:
         return
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax, ax_time) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 2]})
+    frames = max(r["frames"] for r in results)
+    for (name, curve), shade in zip(spec.get("reference_curves", {}).items(), ("0.35", "0.6", "0.75")):
+        ref = reference_curves()[name]
+        points = np.array([p for p in ref["curves"][curve] if p[0] + ref["frames_offset"] <= frames])
+        steps = points[:, 0] + ref["frames_offset"]
+        ax.plot(steps, points[:, 1], color=shade, linewidth=1.2, label=ref["label"])
+        ax.fill_between(steps, points[:, 1] - points[:, 2], points[:, 1] + points[:, 2], color=shade, alpha=0.15, linewidth=0)
     for algo in BENCHMARKED:
-        curves = [dict(r["curve"]) for r in results if r["algo"] == algo]
-        if not curves:
+        runs = [r for r in results if r["algo"] == algo]
+        if not runs:
             continue
-        steps, per_seed = seed_curves(curves)
-        (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({_seed_count(len(curves))})")
+        steps, per_seed = seed_curves([_returns(r) for r in runs])
+        (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({_seed_count(len(runs))})")
         ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.2)
         target = spec["targets"].get(algo)
         if target is not None:
             ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)
+        for i, r in enumerate(runs):  # each seed over its own training time
+            timed = [(p[2] / 60, p[1]) for p in r["curve"] if len(p) == 3 and p[2] is not None]
+            if timed:
+                ax_time.plot(*zip(*timed), color=line.get_color(), linewidth=0.9, alpha=0.8,
+                             label=f"{algo}, each seed" if i == 0 else None)
     for (label, value), style in zip(spec.get("reference_lines", {}).items(), (":", "-.", (0, (5, 5)), (0, (1, 3)))):
         ax.axhline(value, color="gray", linestyle=style, linewidth=1.0, label=f"{label}: {value:g}")
     _frames_axis(ax)
     ax.set_ylabel("deterministic evaluation return")
-    ax.set_title(f"{results[0]['env']} (dashed: targets; gray: published references)")
-    ax.legend()
+    ax.set_title(f"{results[0]['env']} (dashed: targets; gray: published)", fontsize=10)
+    ax.legend(fontsize=7)
+    ax_time.set_xlabel("training minutes, this machine")
+    ax_time.set_title("the same runs over time", fontsize=10)
+    if ax_time.lines:
+        ax_time.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

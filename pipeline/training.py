@@ -424,6 +424,7 @@ class TrainingRun:
         progress.last_eval_frames = progress.frames
         self.logger.log_scalar("eval/return_mean", result.mean, step=progress.frames)
         self.logger.log_scalar("eval/return_std", result.std, step=progress.frames)
+        self.logger.log_scalar("eval/wall_time_s", self.wall_before + time.monotonic() - self.stats.start, step=progress.frames)
         if video and result.frames[0]:
             clip = torch.from_numpy(thumbnails(result.frames[0], TENSORBOARD_SIZE)).permute(0, 3, 1, 2)
             self.logger.log_video("eval/video", clip.unsqueeze(0), step=progress.frames, fps=result.fps)

@@ -68,12 +68,27 @@ def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, m
     monkeypatch.setattr(pipeline.training, "train", lambda cfg: seen.append(
         (cfg.env, cfg.seed, cfg.total_frames, cfg.init_random_frames, cfg.checkpoint_every)) or {"exit_code": 0})
     assert main(["learning", "--grid", "mujoco-suite", "--algos", "sac", "--out", str(tmp_path)]) == 0
-    assert seen == [
-        ("Hopper-v5", 0, 300_000, 10_000, 25_000), ("Hopper-v5", 1, 300_000, 10_000, 25_000),
-        ("Walker2d-v5", 0, 300_000, 10_000, 25_000), ("Walker2d-v5", 1, 300_000, 10_000, 25_000),
-        ("Ant-v5", 0, 300_000, 10_000, 25_000), ("Ant-v5", 1, 300_000, 10_000, 25_000),
-        ("HalfCheetah-v5", 0, 1_000_000, 10_000, 25_000),
-    ]
+    assert seen == [(env, seed, 300_000, 10_000, 25_000)
+                    for env in ("Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5") for seed in (0, 1, 2)]
+
+
+def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_step(tmp_path):
+    """The references' own measure: the value at that step of each seed-mean curve, theirs
+    shifted by their warm-up frames where their steps leave it out, ours interpolated."""
+    from pipeline.learning import markdown_table, reference_at, reference_curves
+
+    tianshou = {int(s): m for s, m, _ in reference_curves()["tianshou_sac"]["curves"]["Hopper"]}
+    assert reference_at("tianshou_sac", "Hopper", 110_000) == pytest.approx(tianshou[100_000])  # its 10k warm-up
+    assert reference_at("td3_paper_td3", "Hopper", 100_000) == pytest.approx(659.5)
+    spec = {"targets": {"sac": 2000}, "references": "", "overrides": [], "report_at": [100_000],
+            "reference_curves": {"tianshou_sac": "Hopper"}}
+    results = [{"env": "Hopper-v5", "algo": "sac", "seed": seed, "frames": 120_000, "target": 2000, "final_return": end,
+                "wall_time_s": 600.0, "env_frames_per_s": 200.0, "curve": [[90_000, start, 500.0], [110_000, end, 700.0]]}
+               for seed, start, end in ((0, 1000.0, 2000.0), (1, 3000.0, 3000.0))]
+    table = markdown_table(results, {"envs": {"Hopper-v5": spec}})
+    at_step = next(line for line in table.splitlines() if "curve at the step" in line)
+    assert "| 100000 | 2 | 2250 ± 750 (seed-mean curve at the step) | 1500, 3000 |" in at_step, at_step
+    assert f"Tianshou SAC (v3, 10 seeds) {reference_at('tianshou_sac', 'Hopper', 100_000):.0f}" in at_step
 
 
 def test_seeds_evaluated_at_different_frames_share_one_curve():
@@ -159,15 +174,16 @@ def test_a_run_without_its_tensorboard_files_reports_from_its_eval_curve(tmp_pat
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / EVAL_CURVE).write_text(json.dumps([[1000, -900.5], [2000, -300]]))
-    assert eval_curve(run_dir) == [(1000, -900.5), (2000, -300.0)]
+    (run_dir / EVAL_CURVE).write_text(json.dumps([[1000, -900.5], [2000, -300]]))  # a curve without its times
+    assert eval_curve(run_dir) == [(1000, -900.5, None), (2000, -300.0, None)]
     (run_dir / EVAL_CURVE).write_text(json.dumps({"not": "a curve"}))
     from torch.utils.tensorboard import SummaryWriter
 
     with SummaryWriter(str(run_dir / "tb")) as writer:
         writer.add_scalar("eval/return_mean", -150.0, 3000)
-    assert eval_curve(run_dir) == [(3000, -150.0)]
-    assert json.loads((run_dir / EVAL_CURVE).read_text()) == [[3000, -150.0]]
+        writer.add_scalar("eval/wall_time_s", 42.0, 3000)  # the run's training time at that evaluation
+    assert eval_curve(run_dir) == [(3000, -150.0, 42.0)]
+    assert json.loads((run_dir / EVAL_CURVE).read_text()) == [[3000, -150.0, 42.0]]
 
 
 def test_compare_puts_grids_side_by_side(tmp_path, capsys):
