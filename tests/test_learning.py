@@ -35,6 +35,43 @@ def test_termination_is_terminated_not_truncated():
     assert not data["next", "truncated"].squeeze(-1)[terminated].any()
 
 
+def test_every_stored_transition_is_the_envs_own(tmp_path):
+    """A worker's buffer at 4 envs a worker, episode ends included, replayed on a fresh
+    Hopper-v5 from each stored state (Hopper observes all of its state but the x position, which
+    no reward or termination reads): the same next observation, reward and termination; each
+    trajectory's steps chain, across batches too; each starts at a reset state, not at the
+    terminal one before it; no episode ends inside one."""
+    import gymnasium as gym
+    import numpy as np
+
+    from pipeline.checkpoint import Checkpointer, read_leaf
+
+    summary = run(tmp_path, "env=Hopper-v5", "total_frames=1200", "init_random_frames=1000", "collector.workers=1",
+                  "collector.envs_per_worker=4", "eval_every=100000")
+    assert summary["exit_code"] == 0 and summary["updates"] > 0
+    stored = Checkpointer(tmp_path / "run" / "checkpoints").load_latest()
+    leaf = lambda *key: read_leaf(stored, key).numpy()  # noqa: E731
+    obs, action, next_obs = leaf("observation"), leaf("action"), leaf("next", "observation")
+    reward, terminated, truncated = leaf("next", "reward")[:, 0], leaf("next", "terminated")[:, 0], leaf("next", "truncated")[:, 0]
+    trajectory = leaf("collector", "traj_ids")
+    assert len(obs) == 1200 and terminated.sum() >= 10  # random actions: Hopper falls every few dozen steps
+    env = gym.make("Hopper-v5").unwrapped
+    env.reset(seed=0)
+    for i in range(len(obs)):
+        assert np.abs(obs[i, 5:]).max() < 10, "a clipped velocity: the state cannot be rebuilt"
+        env.set_state(np.concatenate([[0.0], obs[i, :5]]).astype(np.float64), obs[i, 5:].astype(np.float64))
+        o, r, te, tr, _ = env.step(action[i].astype(np.float64))
+        assert np.abs(o.astype(np.float32) - next_obs[i]).max() < 1e-5, i
+        assert abs(r - reward[i]) < 1e-5 and te == terminated[i] and not truncated[i], i
+    start = env.init_qpos[1:], env.init_qvel
+    for t in np.unique(trajectory):
+        rows = np.flatnonzero(trajectory == t)
+        assert (obs[rows[1:]] == next_obs[rows[:-1]]).all(), f"trajectory {t} does not chain"
+        assert not (terminated | truncated)[rows[:-1]].any(), f"an episode ends inside trajectory {t}"
+        first = obs[rows[0]]
+        assert np.abs(first[:5] - start[0]).max() <= 5e-3 + 1e-6 and np.abs(first[5:] - start[1]).max() <= 5e-3 + 1e-6, t
+
+
 def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path, capsys):
     out = tmp_path / "learning"
     argv = ["learning", "--envs", "Pendulum-v1", "--algos", "td3", "--seeds", "0", "--frames", "1000",
