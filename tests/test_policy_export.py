@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from collectors.envs import Render, inspect_env, make_env
-from helpers import FAST, run
+from helpers import FAST, children, run
 from pipeline import evaluate, export_policy, load_policy, train
 from pipeline.builder import make_learner, make_loss
 from pipeline.checkpoint import Checkpointer, load_state
@@ -182,11 +182,11 @@ def test_a_pendulum_video_has_an_episodes_frames(runs, tmp_path, capsys):
     assert main(["eval", str(runs["sac"]), "--episodes", "2", "--video", str(video), "--video-episodes", "2"]) == 0
     assert f"video: {video}" in capsys.readouterr().out
     for path in (video, tmp_path / "pendulum-2.mp4"):
-        reader = imageio.get_reader(path)
-        assert reader.count_frames() == 200 and reader.get_meta_data()["size"] == (500, 500)
-        reader.close()
+        with imageio.get_reader(path) as reader:
+            assert reader.count_frames() == 200 and reader.get_meta_data()["size"] == (500, 500)
     assert main(["eval", str(runs["sac"]), "--video", str(video)]) == 2
     assert "exists (--force replaces it)" in capsys.readouterr().err
+    assert not children()  # no encoder left running
 
 
 def _mujoco_renders() -> str:
@@ -216,8 +216,9 @@ def test_a_mujoco_episode_is_rendered_offscreen(tmp_path):
     (frames,) = episode_videos(result)
     assert len(frames) == 30 and frames[0].shape == (48, 64, 3) and result.fps == pytest.approx(20.0)
     write_mp4(tmp_path / "cheetah.mp4", frames, result.fps)
-    reader = imageio.get_reader(tmp_path / "cheetah.mp4")
-    assert reader.count_frames() == 30 and reader.get_meta_data()["size"] == (64, 48)
+    with imageio.get_reader(tmp_path / "cheetah.mp4") as reader:  # its ffmpeg process ends with it
+        assert reader.count_frames() == 30 and reader.get_meta_data()["size"] == (64, 48)
+    assert not children()
 
 
 def test_what_cannot_make_a_video_is_one_line(runs, tmp_path, capsys, monkeypatch):
@@ -248,6 +249,7 @@ def test_tensorboard_gets_an_evaluation_video(tmp_path):
     events.Reload()
     (video,) = events.Images("eval/video")  # tensorboard keeps a video as an animated GIF image
     assert (video.width, video.height) == (160, 160) and video.encoded_image_string[:6] == b"GIF89a"
+    assert not children()
 
 
 @pytest.mark.slow  # a 1,000-step episode rendered in software: minutes
@@ -260,5 +262,6 @@ def test_a_halfcheetah_video_from_the_command_line(tmp_path, capsys):
     summary = run(tmp_path, "env=HalfCheetah-v5", "total_frames=600", "collector.workers=1", "eval_every=600")
     video = tmp_path / "cheetah.mp4"
     assert main(["eval", summary["run_dir"], "--episodes", "1", "--video", str(video)]) == 0, capsys.readouterr().err
-    reader = imageio.get_reader(video)
-    assert reader.count_frames() == 1000 and reader.get_meta_data()["size"] == (480, 480)
+    with imageio.get_reader(video) as reader:
+        assert reader.count_frames() == 1000 and reader.get_meta_data()["size"] == (480, 480)
+    assert not children()
