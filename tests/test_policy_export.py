@@ -27,17 +27,27 @@ from pipeline.config import ConfigError
 from pipeline.policy import RunError
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, Path]:
-    """A short finished run of each algo on Pendulum-v1, past its first updates, evaluated at the end."""
-    root = tmp_path_factory.mktemp("policies")
-    out = {}
-    for algo in ("sac", "td3", "ddpg"):  # through the Python API, its overrides a list and a dict
-        summary = train({**dict(o.split("=", 1) for o in FAST), "algo": algo, "run_dir": str(root / algo),
-                         "total_frames": 1000, "collector": {"workers": 1}, "eval_every": 100000, "eval_episodes": 4})
+class Runs(dict):
+    """A short finished run per algo on Pendulum-v1, past its first updates, evaluated at the end
+    (with its tensorboard video), trained on first use through the Python API with a dict of
+    overrides."""
+
+    def __init__(self, root: Path):
+        super().__init__()
+        self.root = root
+
+    def __missing__(self, algo: str) -> Path:
+        summary = train({**dict(o.split("=", 1) for o in FAST), "algo": algo, "run_dir": str(self.root / algo),
+                         "total_frames": 1000, "collector": {"workers": 1}, "eval_every": 100000, "eval_episodes": 4,
+                         "logger": {"video": True}})
         assert summary["exit_code"] == 0 and summary["updates"] > 300, summary
-        out[algo] = Path(summary["run_dir"])
-    return out
+        self[algo] = Path(summary["run_dir"])
+        return self[algo]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Runs:
+    return Runs(tmp_path_factory.mktemp("policies"))
 
 
 def test_the_python_api_refuses_as_the_command_line_does(tmp_path):
@@ -93,15 +103,15 @@ def test_load_policy_works_in_a_fresh_interpreter_elsewhere(runs, tmp_path):
     """Only the installed package, from another directory, numpy in and numpy out."""
     obs = _held_out("Pendulum-v1", 20)
     np.save(tmp_path / "obs.npy", obs)
-    script = (f"import numpy as np, json; from pipeline import load_policy; p = load_policy({str(runs['td3'])!r}); "
+    script = (f"import numpy as np, json; from pipeline import load_policy; p = load_policy({str(runs['sac'])!r}); "
               f"print(json.dumps(p(np.load('obs.npy')).tolist()))")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert np.array_equal(np.array(json.loads(out.stdout.splitlines()[-1]), dtype=np.float32), load_policy(runs["td3"])(obs))
+    assert np.array_equal(np.array(json.loads(out.stdout.splitlines()[-1]), dtype=np.float32), load_policy(runs["sac"])(obs))
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+@pytest.mark.parametrize("algo", ["sac", pytest.param("td3", marks=pytest.mark.slow), pytest.param("ddpg", marks=pytest.mark.slow)])
 def test_the_onnx_program_acts_as_the_actor(runs, tmp_path, algo):
     import onnxruntime
 
@@ -165,13 +175,13 @@ def test_a_program_that_does_not_agree_is_not_written(runs, tmp_path):
 
 
 def test_eval_gives_the_runs_own_last_figure_to_the_digit(runs, capsys):
-    summary = json.loads((runs["ddpg"] / "summary.json").read_text())
-    assert main(["eval", str(runs["ddpg"])]) == 0
+    summary = json.loads((runs["sac"] / "summary.json").read_text())
+    assert main(["eval", str(runs["sac"])]) == 0
     out = capsys.readouterr().out
     assert f"over 4 episodes: {summary['eval_return_mean']:.2f} ± {summary['eval_return_std']:.2f}" in out, out
     assert f"the run's own evaluation of this checkpoint: {summary['eval_return_mean']:.2f}" in out
-    other = evaluate(runs["ddpg"], seed=12345)
-    assert other.run_eval_return is None and other.returns != evaluate(runs["ddpg"]).returns
+    other = evaluate(runs["sac"], seed=12345)
+    assert other.run_eval_return is None and other.returns != evaluate(runs["sac"]).returns
     assert other.stderr == pytest.approx(np.std(other.returns, ddof=1) / 2)
 
 
@@ -240,12 +250,10 @@ def test_what_cannot_make_a_video_is_one_line(runs, tmp_path, capsys, monkeypatc
     assert len(err.splitlines()) == 1 and "imageio_ffmpeg is missing" in err and "offpolicy[video]" in err, err
 
 
-def test_tensorboard_gets_an_evaluation_video(tmp_path):
+def test_tensorboard_gets_an_evaluation_video(runs):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    summary = run(tmp_path, "logger.video=true", "total_frames=600", "collector.workers=1", "eval_every=600")
-    assert summary["exit_code"] == 0
-    events = EventAccumulator(str(Path(summary["run_dir"]) / "tb"), size_guidance={"images": 0})
+    events = EventAccumulator(str(runs["sac"] / "tb"), size_guidance={"images": 0})
     events.Reload()
     (video,) = events.Images("eval/video")  # tensorboard keeps a video as an animated GIF image
     assert (video.width, video.height) == (160, 160) and video.encoded_image_string[:6] == b"GIF89a"
