@@ -30,8 +30,9 @@ def _wheel(out: Path) -> Path:
 
 
 def test_the_wheel_holds_every_config(tmp_path):
+    """The grids, the algo options and the published reference curves."""
     names = set(zipfile.ZipFile(_wheel(tmp_path)).namelist())
-    configs = {str(p.relative_to(ROOT / "configs")) for p in (ROOT / "configs").rglob("*.yaml")}
+    configs = {str(p.relative_to(ROOT / "configs")) for p in (ROOT / "configs").rglob("*") if p.suffix in (".yaml", ".json")}
     assert configs and {f"pipeline/configs/{c}" for c in configs} <= names
 
 
