@@ -1,8 +1,8 @@
 # `offpolicy learning --grid mujoco-suite`: SAC on the MuJoCo suite at the budgets it is known by,
 # against the published tables. Same layout as learning.yaml; an env's `seeds` replace the file's.
 # Targets: the best reference at equal frames. `reference_curves` (configs/references.json) are drawn
-# beside ours, `reference_lines` (published final values without a curve) as gray lines; the table
-# reads ours and theirs off the seed-mean curves at each step of `report_at`.
+# beside offpolicy's, `reference_lines` (published final values without a curve) as gray lines; the table
+# reads offpolicy's values and the references' off the curves of the mean over seeds at each step of `report_at`.
 # The references ran older env versions (v1 for the TD3 paper, v2-v4 for the others): v5 changed
 # the models' physics details, and Ant's observation of its contact forces differs (v4 left them
 # out by default; v5 observes them, 105 values in all), so a row compares across versions, as

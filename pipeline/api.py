@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from collectors.envs import EnvError, Render, inspect_env, make_env
+from pipeline.builder import make_worker_policy
 from pipeline.config import ConfigError, compose
 from pipeline.evaluation import EVAL_SEED
 from pipeline.evaluation import evaluate as run_episodes
@@ -81,7 +82,7 @@ def train(config: list[str] | dict | None = None) -> dict:
 @dataclass
 class EvalResult:
     """An evaluation of a run's checkpoint: the returns, their mean, std and standard error,
-    the seed and the run's own figure for that checkpoint (None: the run did not evaluate it)."""
+    the evaluation seed and the figure the run itself recorded for that checkpoint (None: it did not evaluate it)."""
 
     returns: list[float]
     mean: float
@@ -126,8 +127,6 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, seed: int | None 
         except VideoError as err:
             raise RunError(str(err)) from None
         render = Render()
-    from pipeline.builder import make_worker_policy
-
     seed = cfg.seed + EVAL_SEED if seed is None else seed
     env = make_env(cfg.env, n, render=render)
     try:

@@ -199,7 +199,7 @@ def _grid_problem(grid) -> str:
     return ""
 
 
-#: Published seed-mean curves (their sources and measures inside), drawn beside ours.
+#: Published curves of the mean over seeds (their sources and measures inside), drawn beside offpolicy's.
 REFERENCES = CONFIG_DIR / "references.json"
 
 
@@ -211,7 +211,7 @@ def reference_curves() -> dict:
 
 
 def reference_at(name: str, curve: str, frames: int) -> float:
-    """A reference's seed-mean return at ``frames`` environment frames (its own measure),
+    """A reference's mean return over seeds at ``frames`` environment frames (its own measure),
     interpolated between its evaluations."""
     ref = reference_curves()[name]
     points = np.array(ref["curves"][curve])
@@ -341,13 +341,9 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         wall = statistics.fmean(r["wall_time_s"] for r in runs)
         rate = statistics.fmean(r["frames"] / r["wall_time_s"] for r in runs)  # every session of each run
         resumed = sum(1 for r in runs if r.get("resumes"))
-        published = "; ".join(
-            f"{reference_curves()[name]['label']} {reference_at(name, curve, runs[0]['frames']):.0f}"
-            for name, curve in grid["envs"][env].get("reference_curves", {}).items()
-        ) or "–"
         rows.append(
             f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
-            f"{', '.join(f'{f:.0f}' for f in finals)} | {published} | {'–' if target is None else target} | {met} "
+            f"{', '.join(f'{f:.0f}' for f in finals)} | {_published(grid['envs'][env], runs[0]['frames'])} | {'–' if target is None else target} | {met} "
             f"| {wall / 60:.1f} min "
             f"| {rate:.0f} | {f'{resumed} of {len(runs)}' if resumed else 'no'} |"
         )
@@ -363,8 +359,14 @@ def markdown_table(results: list[dict], grid: dict) -> str:
     return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
+def _published(spec: dict, frames: int) -> str:
+    """Each reference curve an env names, read at ``frames``."""
+    return "; ".join(f"{reference_curves()[name]['label']} {reference_at(name, curve, frames):.0f}"
+                     for name, curve in spec.get("reference_curves", {}).items()) or "–"
+
+
 def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
-    """The seed-mean curve's value at each step an env's ``report_at`` names, ours beside each
+    """The curve of the mean over seeds's value at each step an env's ``report_at`` names, offpolicy's beside each
     published curve's: the references' own measure, read off the same step."""
     rows = []
     for env, spec in envs:
@@ -376,11 +378,9 @@ def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
             for frames in spec["report_at"]:
                 if not steps[0] <= frames <= steps[-1]:
                     continue
-                at = per_seed[:, np.searchsorted(steps, frames)] if frames in steps else [np.interp(frames, steps, c) for c in per_seed]
-                published = "; ".join(f"{reference_curves()[name]['label']} {reference_at(name, curve, frames):.0f}"
-                                      for name, curve in spec["reference_curves"].items()) or "–"
-                rows.append(f"| {env} | {algo} | {frames} | {len(runs)} | {np.mean(at):.0f} ± {np.std(at):.0f} (seed-mean "
-                            f"curve at the step) | {', '.join(f'{v:.0f}' for v in at)} | {published} | | | | | |")
+                at = [np.interp(frames, steps, c) for c in per_seed]
+                rows.append(f"| {env} | {algo} | {frames} | {len(runs)} | {np.mean(at):.0f} ± {np.std(at):.0f} (mean over "
+                            f"seeds at the step) | {', '.join(f'{v:.0f}' for v in at)} | {_published(spec, frames)} | | | | | |")
     return rows
 
 
@@ -473,7 +473,7 @@ def _returns(result: dict) -> dict[int, float]:
 
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
     """Mean evaluation return per algo over frames (the seeds' range shaded, targets dashed, the
-    references' seed-mean curves gray, their std shaded) and over training minutes."""
+    references' curves of the mean over seeds gray, their std shaded) and over training minutes."""
     plt = _pyplot() if results else None
     if plt is None:
         return

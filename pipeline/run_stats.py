@@ -19,7 +19,7 @@ class Progress:
     eval_return_mean: float = float("nan")
     eval_return_std: float = float("nan")
     eval_return_stderr: float = float("nan")
-    eval_seed: int = -1  # the seed of the last evaluation's envs: eval of this checkpoint draws the same episodes
+    eval_seed: int = -1  # the last evaluation's env seed: eval of this checkpoint draws the same episodes
     last_eval_frames: int = 0
     last_checkpoint_frames: int = 0
     last_log_frames: int = 0

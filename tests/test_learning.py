@@ -110,8 +110,8 @@ def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, m
 
 
 def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_step(tmp_path):
-    """The references' own measure: the value at that step of each seed-mean curve, theirs
-    shifted by their warm-up frames where their steps leave it out, ours interpolated."""
+    """The references' own measure: the value at that step of each curve of the mean over seeds, theirs
+    shifted by their warm-up frames where their steps leave it out, offpolicy's interpolated."""
     from pipeline.learning import markdown_table, reference_at, reference_curves
 
     tianshou = {int(s): m for s, m, _ in reference_curves()["tianshou_sac"]["curves"]["Hopper"]}
@@ -123,8 +123,8 @@ def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_s
                 "wall_time_s": 600.0, "env_frames_per_s": 200.0, "curve": [[90_000, start, 500.0], [110_000, end, 700.0]]}
                for seed, start, end in ((0, 1000.0, 2000.0), (1, 3000.0, 3000.0))]
     table = markdown_table(results, {"envs": {"Hopper-v5": spec}})
-    at_step = next(line for line in table.splitlines() if "curve at the step" in line)
-    assert "| 100000 | 2 | 2250 ± 750 (seed-mean curve at the step) | 1500, 3000 |" in at_step, at_step
+    at_step = next(line for line in table.splitlines() if "mean over seeds at the step" in line)
+    assert "| 100000 | 2 | 2250 ± 750 (mean over seeds at the step) | 1500, 3000 |" in at_step, at_step
     assert f"Tianshou SAC (v3, 10 seeds) {reference_at('tianshou_sac', 'Hopper', 100_000):.0f}" in at_step
 
 

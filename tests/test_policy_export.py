@@ -169,8 +169,8 @@ def test_export_refuses_in_one_line(runs, tmp_path, capsys, monkeypatch):
 
 def test_a_program_that_does_not_agree_is_not_written(runs, tmp_path):
     out = tmp_path / "p.onnx"
-    with pytest.raises(RunError, match="differs from the checkpoint's actor by .* tolerance 0"):
-        export_policy(runs["sac"], "onnx", out, tolerance=0.0)  # ONNX's tanh rounds otherwise than torch's
+    with pytest.raises(RunError, match="differs from the checkpoint's actor by .* tolerance -1"):
+        export_policy(runs["sac"], "onnx", out, tolerance=-1.0)  # no difference passes
     assert not list(tmp_path.iterdir())
 
 
