@@ -38,9 +38,12 @@ class EnvInfo:
 
 @dataclass(frozen=True)
 class WorkerSpec:
-    """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy, and
-    the learner's pid when the worker is its child (a Ray actor is not: 0), and the niceness a
-    child takes."""
+    """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy; the
+    pid of the process that starts it, whose death kills it (the learner, or the fork server
+    the learner runs: ``collectors/warm.py``; a Ray actor has none: 0) and the learner's own
+    (0: that same process); the niceness it takes, and the seed of its own random draws (the
+    warm-up's uniform actions, the exploration noise), which a forked worker would otherwise
+    share with its siblings."""
 
     worker: int
     fault_dir: Path
@@ -48,6 +51,8 @@ class WorkerSpec:
     parent_pid: int = 0
     nice: int = 0
     share_model: bool = True
+    learner_pid: int = 0
+    seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,7 @@ class CollectionShape:
     share_model: bool = True
     n_step: int = 1
     gamma: float = 1.0
+    start_method: str = "forkserver"
 
 
 def make_env(
@@ -99,10 +105,14 @@ def make_env(
     (``share_mujoco_model``) unless ``worker.share_model`` is false. ``render`` builds the envs
     with ``render_mode="rgb_array"`` (for videos of the evaluation).
     """
-    if worker is not None and worker.parent_pid and os.getpid() != worker.parent_pid:  # TorchRL builds one in the learner too
+    if worker is not None and worker.parent_pid and os.getpid() != (worker.learner_pid or worker.parent_pid):
+        # in the worker (TorchRL builds one env in the learner too)
         die_with_parent(worker.parent_pid)
         if worker.nice > os.getpriority(os.PRIO_PROCESS, 0):  # lowering it back would need privileges
             os.setpriority(os.PRIO_PROCESS, 0, worker.nice)
+        if worker.seed is not None:
+            torch.manual_seed(worker.seed)
+            np.random.seed(worker.seed % 2**32)
     if num_envs > 1:
         envs = [_make_gym(env_id, worker, index, render) for index in range(num_envs)]
         if worker is None or worker.share_model:

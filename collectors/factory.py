@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
@@ -14,6 +15,7 @@ from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_epis
 from collectors.nstep import NStepReturns
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from collectors.errors import WriteLockLost
+from collectors.warm import start_method, wait_ready, warm_up
 
 
 def make_collector(
@@ -26,7 +28,8 @@ def make_collector(
     timeout: float = 5.0,
     pre_collect_hook=None,
 ):
-    """``shape.workers`` spawned processes, each stepping ``shape.envs_per_worker`` batched envs.
+    """``shape.workers`` processes, each stepping ``shape.envs_per_worker`` batched envs; forked
+    from a warm fork server, or spawned (``shape.start_method``: ``collectors/warm.py``).
 
     Args:
         env_id: the gymnasium id each worker makes its envs from.
@@ -46,15 +49,25 @@ def make_collector(
     most. Each worker's envs report faults into ``fault_dir``. With ``shape.n_step`` > 1 each
     worker turns its rollouts into n-step transitions itself (``NStepReturns``, its own copy).
     """
+    parent_pid = warm_up(shape.start_method)
+    wait_ready(shape.start_method)
     env_fns = [
         env_factory(
             env_id, shape.envs_per_worker,
-            WorkerSpec(worker, fault_dir, shape.non_finite, os.getpid(), shape.nice, shape.share_model),
+            WorkerSpec(worker, fault_dir, shape.non_finite, parent_pid, shape.nice, shape.share_model,
+                       learner_pid=os.getpid(), seed=worker_seed(shape.seed, worker)),
             reads_episode_starts(policy),
         )
         for worker in range(shape.workers)
     ]
-    collector = Collector(
+    with start_method(shape.start_method):
+        collector = _collector(env_fns, policy, replay_buffer, shape, timeout, pre_collect_hook)
+    collector.set_seed(shape.seed)
+    return collector
+
+
+def _collector(env_fns, policy, replay_buffer, shape: CollectionShape, timeout: float, pre_collect_hook):
+    return Collector(
         env_fns,
         policy,
         num_collectors=shape.workers,
@@ -70,8 +83,11 @@ def make_collector(
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
         auto_register_policy_transforms=False,  # the envs track episode starts exactly when the policy reads them
     )
-    collector.set_seed(shape.seed)
-    return collector
+
+
+def worker_seed(seed: int, worker: int) -> int:
+    """The seed of worker ``worker``'s own random draws in a session seeded ``seed``."""
+    return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 
 #: CPU seconds one worker takes to start (spawn, imports, env and policy built), and the wall

@@ -40,6 +40,13 @@ class SamplesPerInsert:
         return updates / max(1, frames - self.min_frames)
 
 
+def claimed_frames(path: Path) -> int:
+    """The frames claimed so far at the gate whose state file is ``path`` (0 while it does not
+    exist yet): what a process watching a run from outside reads of its progress."""
+    path = Path(path)
+    return int(np.fromfile(path, dtype=np.int64)[1]) if path.exists() and path.stat().st_size == 16 else 0
+
+
 class InsertGate:
     """The workers' side: each batch claims its frames first and waits while none are left.
 

@@ -48,6 +48,7 @@ from torchrl.objectives import SoftUpdate
 
 from collectors.envs import EnvError, inspect_env
 from collectors.exploration import VERSION_KEY
+from collectors.warm import START_METHODS
 from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
@@ -535,30 +536,62 @@ def bench_under_load(busy: int, frames: int, overrides: tuple[str, ...] = ()) ->
     return {"busy": busy, "frames": frames, "overrides": list(overrides), **{k: summary[k] for k in keys}}
 
 
-def bench_startup(env_id: str, workers: int) -> dict:
-    """Seconds until ``workers`` spawned workers report ready (the collector's constructor), the
-    number ``collector.workers`` is checked against before a run starts."""
-    from collectors.envs import CollectionShape
-    from collectors.factory import make_collector, shutdown_collector
-    from collectors.supervisor import started
-    from collectors.replay import make_replay_buffer
-    from pipeline.builder import make_learner, make_loss, make_worker_policy
-    from pipeline.config import compose
+def bench_startup(env_id: str, workers: int, start: str) -> dict:
+    """One short ``offpolicy train`` from the command, its workers started by ``start``: seconds
+    from the command to its first batch in the buffer and to its first update; one worker
+    SIGKILLed once the learner trains, and the seconds from its failure being seen to the
+    restarted workers' first batch; then from the last update to the process's exit."""
+    import subprocess
+    import sys
 
-    cfg = compose([f"env={env_id}", "device=cpu"])
-    info = inspect_env(env_id)
-    policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
+    from collectors.rate_limiter import claimed_frames
+
+    batch = 200
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        replay_buffer = make_replay_buffer(10_000, 256, tmp / "buffer")
-        (tmp / "faults").mkdir()
-        shape = CollectionShape(workers, 1, 200, False, init_random_frames=0, seed=0)
-        start = time.perf_counter()
-        collector = started(partial(make_collector, env_id, policy, replay_buffer, shape, fault_dir=tmp / "faults"), 900)
-        seconds = time.perf_counter() - start
-        shutdown_collector(collector)
-    settle()
-    return {"env": env_id, "workers": workers, "startup_s": seconds}
+        run_dir = Path(tmp) / "run"
+        command = [sys.executable, "-m", "pipeline", "train", f"env={env_id}", f"run_dir={run_dir}",
+                   f"collector.workers={workers}", "collector.envs_per_worker=1", f"collector.frames_per_batch={batch}",
+                   f"collector.start_method={start}", f"init_random_frames={workers * batch}",
+                   f"total_frames={workers * batch * 4}", "utd_ratio=0.25", "compile=false", "eval_every=1000000000",
+                   "logger.progress=false"]
+        launched = time.time()
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            while claimed_frames(run_dir / "insert_gate") <= workers * batch * 2 and proc.poll() is None:
+                time.sleep(0.01)
+            victims = _workers_of(proc.pid)
+            if victims:
+                victims[0].kill()
+            proc.wait(timeout=600)
+            exited = time.time()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        summary = json.loads((run_dir / "summary.json").read_text())
+    failure = (summary["worker_failures"] or [{}])[0]
+    return {
+        "env": env_id, "workers": workers, "start_method": start, "exit_code": summary["exit_code"],
+        "first_batch_s": summary["first_batch_at"] - launched,
+        "first_update_s": summary["first_update_at"] - launched,
+        "restart_s": failure["recovered_at"] - failure["detected_at"] if "recovered_at" in failure else float("nan"),
+        "shutdown_s": exited - summary["last_update_at"],
+    }
+
+
+def _workers_of(pid: int) -> list:
+    """The worker processes under learner ``pid``: spawned, or forked by its fork server (not the
+    server itself, nor the resource tracker)."""
+    import psutil
+
+    def line(p):
+        try:
+            return " ".join(p.cmdline())
+        except psutil.Error:
+            return ""
+
+    server = "multiprocessing.forkserver"
+    return [p for p in psutil.Process(pid).children(recursive=True)
+            if "spawn_main" in line(p) or (server in line(p) and server in line(p.parent()))]
 
 
 def bench_checkpoint(env_id: str, frames: int) -> dict:
@@ -984,10 +1017,16 @@ def _peers_part(args, report: dict, sections: list) -> None:
 
 
 def _startup_part(args, report: dict, sections: list) -> None:
-    """Seconds until every worker reports ready, for 1 to 8 workers."""
-    report["startup"] = runs = [bench_startup(args.env, workers) for workers in (1, 2, 4, 8)]
-    sections.append(f"Worker start-up ({args.env}, {os.cpu_count()} cores), seconds until every worker reports ready: "
-                    + ", ".join(f"{r['workers']} workers {r['startup_s']:.1f} s" for r in runs))
+    """A short run's start-up, restart and shutdown for 1 to 8 workers, each start method."""
+    report["startup"] = runs = [bench_startup(args.env, workers, start)
+                                for workers in (1, 2, 4, 8) for start in START_METHODS]
+    rows = [f"| {r['start_method']} | {r['workers']} | {r['first_batch_s']:.1f} | {r['first_update_s']:.1f} | "
+            f"{r['restart_s']:.1f} | {r['shutdown_s']:.2f} |" for r in runs]
+    sections.append(f"Start-up ({args.env}, {os.cpu_count()} cores), seconds: from the command to the first batch "
+                    "in the buffer and to the first update, a SIGKILLed worker's restart (its failure seen to the "
+                    "restarted workers' first batch), the last update to the process's exit\n\n"
+                    "| start method | workers | first batch | first update | restart | shutdown |\n|---|---|---|---|---|---|\n"
+                    + "\n".join(rows))
 
 
 def _checkpoint_part(args, report: dict, sections: list) -> None:
@@ -1010,8 +1049,8 @@ def main(argv: list[str]) -> int:
                         help="comma-separated; also replay (updates/s with uniform and prioritized replay), "
                              "peers (SB3, SBX, TorchRL's sota SAC and ours with the defaults), "
                              "under-load (the default job alone and beside busy processes), "
-                             "ray (the Ray backend, needs .[ray]), startup (workers' "
-                             "start-up time), checkpoint (a checkpoint's write, verify and restore time)")
+                             "ray (the Ray backend, needs .[ray]), startup (a run's "
+                             "start-up, a worker's restart and the shutdown, per start method), checkpoint (a checkpoint's write, verify and restore time)")
     parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
                         help="frames in the checkpoint part's buffer")
     parser.add_argument("--busy", type=_sizes, default=[1, 3],

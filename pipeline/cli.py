@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
 import logging
+import multiprocessing
+import os
 import sys
 from pathlib import Path
 
-from pipeline.algos import ALGORITHMS
+from collectors.warm import START_METHODS, warm_up
 from pipeline.arguments import Parser, positive_int
-from pipeline.config import ConfigError, field_docs
 
 USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides, e.g. algo=td3 env=HalfCheetah-v5)
        offpolicy eval RUN_DIR [--episodes N] [--seed S] [--video FILE.mp4] [loss=.. env=..]   evaluate a run's latest checkpoint deterministically
@@ -18,6 +20,9 @@ USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides
 
 
 def _train_help() -> str:
+    from pipeline.algos import ALGORITHMS
+    from pipeline.config import field_docs
+
     rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
     groups = [f"  algo={name:<23} {' '.join(f'algo.{k}={v!r}' for k, v in a.config.items()) or 'the defaults below'}"
               for name, a in ALGORITHMS.items()]
@@ -65,8 +70,11 @@ def _main(argv: list[str]) -> int:
 
 def _train(overrides: list[str]) -> int:
     from pipeline.api import train
+    from pipeline.config import ConfigError
+    from pipeline.signals import StopSignals
     from pipeline.training import strict_json
 
+    StopSignals.process_ends_with_run = True
     try:
         summary = train(overrides)
     except ConfigError as err:
@@ -114,6 +122,7 @@ def _eval(args: list[str]) -> int:
     imports = _imports(parser, ns.imports)
     from collectors.envs import EnvError
     from pipeline.api import RunError, evaluate
+    from pipeline.config import ConfigError
 
     try:
         r = evaluate(Path(ns.run_dir), ns.episodes, ns.seed, ns.checkpoint, imports, ns.video, ns.video_episodes, ns.force)
@@ -140,6 +149,7 @@ def _export(args: list[str]) -> int:
     imports = _imports(parser, ns.imports)
     from collectors.envs import EnvError
     from pipeline.api import RunError, export_policy
+    from pipeline.config import ConfigError
 
     try:
         meta = export_policy(Path(ns.run_dir), ns.format, ns.out, ns.force, ns.checkpoint, imports)
@@ -153,5 +163,34 @@ def _export(args: list[str]) -> int:
     return 0
 
 
+def entry() -> None:
+    """The ``offpolicy`` command: the fork server started first, ``main()``, then an exit that
+    skips the interpreter's teardown.
+
+    The server's imports (torch, the envs) run beside the learner's own, and this module imports
+    nothing heavy before it: on 2 cores both finish in about the time one would take.
+
+    With torch loaded, freeing every module at exit takes 2–3 s of CPU and holds nothing of the
+    run's: its files are closed and flushed by then. The ``atexit`` handlers still run first
+    (``multiprocessing``'s, which ends its children and unlinks their semaphores; logging's).
+    """
+    if _forks_workers(sys.argv[1:]):
+        multiprocessing.set_start_method(START_METHODS[0], force=True)  # the process's, for its whole life
+        warm_up(START_METHODS[0])
+    code = main()
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _forks_workers(argv: list[str]) -> bool:
+    """Whether ``offpolicy train ARGV`` will fork its workers (the default start method, the
+    process backend), read from the command line before it is parsed (and checked) in full."""
+    settings = dict(a.partition("=")[::2] for a in argv[1:] if "=" in a)
+    return (argv[:1] == ["train"] and not {"-h", "--help"} & set(argv) and settings.get("collector.start_method", START_METHODS[0]) == START_METHODS[0]
+            and settings.get("collector.backend", "process") == "process")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -25,6 +25,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
+from collectors.warm import START_METHODS
 from pipeline.algos import ALGORITHMS, ALGOS
 from pipeline.machine import CORES_PER_WORKER, ENVS_PER_WORKER, choose_defaults
 
@@ -73,6 +74,10 @@ class CollectorConfig:
     sync: bool = doc("wait for every worker each iteration (true) or take batches as they come", False)
     frames_per_batch: int = doc("frames each worker collects between two learner turns (a multiple of envs_per_worker)", 256)
     backend: str = doc("process (TorchRL multiprocess collectors) or ray (the same collectors as Ray actors)", "process")
+    start_method: str = doc(
+        "how process workers start: forkserver (forked from one server that imported torch and the envs "
+        "once: well under a second a worker) or spawn (a fresh interpreter each, seconds of imports)", "forkserver"
+    )
     non_finite: str = doc("a NaN/inf observation or reward: stop the run, or drop and count the transition", "stop")
     nice: int = doc(
         "niceness of the worker processes, 0-19 (process backend): above 0, the learner's threads take "
@@ -413,6 +418,9 @@ def _check_collection(c: TrainConfig) -> None:
         raise ConfigError(
             f"algo.batch_size: {a.batch_size} is larger than the replay buffer (replay.capacity={c.replay.capacity})"
         )
+    if c.collector.start_method not in START_METHODS:
+        raise ConfigError(f"collector.start_method: {c.collector.start_method!r} is not supported; accepted: "
+                          f"{', '.join(START_METHODS)}")
     if c.collector.backend not in BACKENDS:
         raise ConfigError(f"collector.backend: {c.collector.backend!r} is not supported; accepted: {', '.join(BACKENDS)}")
     if c.collector.backend == "ray" and importlib.util.find_spec("ray") is None:

@@ -77,14 +77,28 @@ class SessionStats:
     rates: dict = field(default_factory=lambda: {
         "env_frames_per_s": 0.0, "updates_per_s": 0.0, "updates_per_s_learning": 0.0, "utd_ratio": 0.0})
     meter: StatsMeter = field(default_factory=StatsMeter)
+    #: Unix times of the session's first batch in the buffer, first and last update: what a
+    #: start-up or a shutdown costs, read against the command's own start and exit.
+    timeline: dict = field(default_factory=lambda: {"first_batch_at": None, "first_update_at": None,
+                                                    "last_update_at": None})
 
     def __post_init__(self):
         self.quarters = [self.frames + (self.total_frames - self.frames) * k // 4 for k in (1, 3)]
 
     def updating(self, updates: int) -> None:
         """Before each update: the first one starts the learning clock."""
+        self.timeline["last_update_at"] = time.time()
         if self.learning_start is None:
             self.learning_start = (time.monotonic(), updates)
+            self.timeline["first_update_at"] = self.timeline["last_update_at"]
+
+    def batch_arrived(self) -> None:
+        """At each batch: the session's first, and the first after each restart (the failure's
+        ``recovered_at``: a restart's cost is that minus its ``detected_at``)."""
+        if self.timeline["first_batch_at"] is None:
+            self.timeline["first_batch_at"] = time.time()
+        if self.failures and "recovered_at" not in self.failures[-1]:
+            self.failures[-1]["recovered_at"] = time.time()
 
     def measure(self, frames: int, updates: int, utd_ratio: float) -> dict:
         """The rates so far, after a batch."""
@@ -111,6 +125,7 @@ class SessionStats:
             "policy_lag_mean": sum(self.lags) / len(self.lags) if self.lags else float("nan"),
             "worker_restarts": self.restarts,
             "worker_failures": self.failures,
+            **self.timeline,
         }
 
     def _steady(self) -> dict:

@@ -23,6 +23,10 @@ class StopSignals:
     """
 
     CODES = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
+    #: Set by a command whose process exits when the run ends (``offpolicy train``): once a
+    #: signal has stopped the run, later ones stay noted to the end, so that a second Ctrl-C
+    #: landing after the summary cannot turn the exit code into a traceback or a kill.
+    process_ends_with_run = False
 
     def __init__(self):
         self.code, self.armed, self._previous = 0, True, {}
@@ -35,6 +39,8 @@ class StopSignals:
         return self
 
     def __exit__(self, *exc) -> None:
+        if self.code and self.process_ends_with_run:
+            return
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
 

@@ -18,6 +18,7 @@ the signals in ``signals.py``, the counters and the session's measurements in ``
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
@@ -39,6 +40,7 @@ from collectors.factory import START_CPU_S, startup_estimate_s
 from collectors.rate_limiter import RateLimiter
 from collectors.replay import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since
 from collectors.supervisor import WorkerFailure
+from collectors.warm import start_method, warm_up
 from collectors.workers import Workers, start_workers
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
@@ -68,21 +70,28 @@ def train(cfg: TrainConfig) -> dict:
     Raises:
         ConfigError: a setting or run folder that cannot start, before any worker starts.
     """
-    info = inspect_env(cfg.env)
-    if getattr(cfg, "machine_choice", ""):
-        log.info(cfg.machine_choice)
-    if cfg.collector.backend != "ray":
-        _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
-    threads = torch.get_num_threads()
-    try:
-        if cfg.collector.backend != "ray":
-            return _train(cfg, info)
-        from collectors.ray_workers import ray_runtime
+    process = cfg.collector.backend != "ray"
+    # The whole run in the workers' start method: the locks and queues it shares with them are
+    # made in that context (multiprocessing refuses others).
+    with start_method(cfg.collector.start_method) if process else contextlib.nullcontext():
+        if process:
+            warm_up(cfg.collector.start_method)  # its imports run while the learner builds its parts
+        info = inspect_env(cfg.env)
+        if getattr(cfg, "machine_choice", ""):
+            log.info(cfg.machine_choice)
+        if process:
+            _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
+        threads = torch.get_num_threads()
+        try:
+            if process:
+                return _train(cfg, info)
+            from collectors.ray_workers import ray_runtime
 
-        with ray_runtime(cfg.ray.address, cfg.ray.num_cpus or math.ceil(cfg.collector.workers * cfg.ray.cpus_per_worker)):
-            return _train(cfg, info)
-    finally:
-        torch.set_num_threads(threads)  # the learner's (and TorchRL's) changes end with the run
+            cpus = cfg.ray.num_cpus or math.ceil(cfg.collector.workers * cfg.ray.cpus_per_worker)
+            with ray_runtime(cfg.ray.address, cpus):
+                return _train(cfg, info)
+        finally:
+            torch.set_num_threads(threads)  # the learner's (and TorchRL's) changes end with the run
 
 
 def _check_startup(workers: int, timeout: float) -> None:
@@ -239,7 +248,7 @@ class TrainingRun:
             cfg.collector.workers, cfg.collector.envs_per_worker, cfg.collector.frames_per_batch, cfg.collector.sync,
             init_random_frames=max(0, cfg.init_random_frames - frames), seed=cfg.seed + frames,
             non_finite=cfg.collector.non_finite, nice=cfg.collector.nice, share_model=cfg.collector.share_model,
-            n_step=cfg.replay.n_step, gamma=cfg.algo.gamma,
+            n_step=cfg.replay.n_step, gamma=cfg.algo.gamma, start_method=cfg.collector.start_method,
         )
         workers = start_workers(
             cfg.collector.backend, cfg.env, self.policy, self.replay_buffer, self.limiter.gate, shape,
@@ -259,6 +268,7 @@ class TrainingRun:
     def collect(self) -> None:
         """Count the batch's frames; read the returns and policy lag of the frames written since."""
         new_frames = self.limiter.frames - self.progress.frames
+        self.stats.batch_arrived()
         fresh, self.written = self.workers.on_buffer(partial(written_since, self.replay_buffer, self.written))
         if fresh is not None:
             self.stats.train_returns += episode_returns(fresh)
@@ -315,7 +325,10 @@ class TrainingRun:
 
     def recover(self, failure: WorkerFailure) -> bool:
         """After a worker's failure: restart the workers with the current weights (True), or end
-        the run (False) when the failure is fatal, the restarts are used up, or every frame is in."""
+        the run (False) when the failure is fatal, the restarts are used up, or every frame is in.
+        A signal that came first stops the run instead: TorchRL's start-up turns one that lands in
+        it into an error of its own, which reads as the workers' failure."""
+        self.stop.check()
         cfg, progress, stats = self.cfg, self.progress, self.stats
         if self.limiter.all_in():
             # Every frame is in, some not yet yielded: sync workers wait for a round that the
@@ -391,7 +404,7 @@ class TrainingRun:
             "learner_threads": self.threads,
             "learner_threads_used": {str(count): n for count, n in sorted(self.tuner.used.items())},
             "wall_time_s": progress.wall_time_s,
-            **{k: v for k, v in stats.items() if k not in ("worker_restarts", "worker_failures")},
+            **{k: v for k, v in stats.items() if k not in ("worker_restarts", "worker_failures", *self.stats.timeline)},
             "eval_return_mean": progress.eval_return_mean,
             "eval_return_std": progress.eval_return_std,
             "eval_return_stderr": progress.eval_return_stderr,
@@ -403,6 +416,7 @@ class TrainingRun:
             "resumes": progress.resumes,
             "worker_restarts": stats["worker_restarts"],
             "worker_failures": stats["worker_failures"],
+            **self.stats.timeline,
             "dropped_non_finite": self.replay_buffer.dropped.value,
             "exit_code": self.exit_code,
             "stopped_by": self.stop.name or None,

@@ -8,9 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import psutil
 
+from collectors.rate_limiter import claimed_frames as gate_claims
 from pipeline.config import compose
 from pipeline.training import train
 
@@ -39,11 +39,24 @@ def command_line(p: psutil.Process) -> str:
         return ""
 
 
+def _helper(p: psutil.Process, line: str) -> bool:
+    """Multiprocessing's resource tracker, or its fork server (not a worker it forked: those
+    carry its command line too, under it)."""
+    if "multiprocessing.resource_tracker" in line:
+        return True
+    server = "multiprocessing.forkserver"
+    try:
+        return server in line and server not in command_line(p.parent())
+    except (psutil.NoSuchProcess, AttributeError):  # no parent left
+        return False
+
+
 def _live(procs: list[psutil.Process]) -> list[tuple[psutil.Process, str]]:
     """Those of ``procs`` still running, with their command lines, less multiprocessing's
-    resource tracker (it lives as long as its parent)."""
+    resource tracker and fork server (each lives as long as its parent; a worker the server
+    forked is still listed)."""
     lines = [(p, command_line(p)) for p in procs]
-    return [(p, line) for p, line in lines if line and "resource_tracker" not in line]
+    return [(p, line) for p, line in lines if line and not _helper(p, line)]
 
 
 def children() -> list[str]:
@@ -53,8 +66,7 @@ def children() -> list[str]:
 
 def claimed_frames(run_dir: Path) -> int:
     """Frames the workers have claimed from the rate limiter's gate (its state file)."""
-    gate = run_dir / "insert_gate"
-    return int(np.fromfile(gate, dtype=np.int64)[1]) if gate.exists() and gate.stat().st_size == 16 else 0
+    return gate_claims(run_dir / "insert_gate")
 
 
 def wait_for_claims(run_dir: Path, frames: int, proc, timeout: float = 120) -> None:
@@ -106,15 +118,21 @@ def shm_entries() -> set[str]:
 def leaked_shm(before: set[str]) -> set[str]:
     """Entries of /dev/shm made since ``before`` that no live process maps: another job's
     semaphores (a learning run beside the tests) are mapped by its processes while they live;
-    a leaked one is mapped by none."""
-    new = shm_entries() - before
-    if not new:
-        return new
-    mapped = set()
+    a leaked one is mapped by none. Matched by inode: glibc maps a semaphore under the temporary
+    name it was created as."""
+    new = {}
+    for name in shm_entries() - before:
+        try:
+            new[os.stat(f"/dev/shm/{name}").st_ino] = name
+        except FileNotFoundError:  # unlinked since the listing
+            continue
     for maps in Path("/proc").glob("[0-9]*/maps"):
         try:
             text = maps.read_text()
         except OSError:  # the process ended, or is not ours to read
             continue
-        mapped.update(name for name in new if f"/dev/shm/{name}" in text)
-    return new - mapped
+        for line in text.splitlines():
+            fields = line.split(maxsplit=5)
+            if len(fields) == 6 and "/dev/shm/" in fields[5]:
+                new.pop(int(fields[4]), None)
+    return set(new.values())

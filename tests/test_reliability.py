@@ -320,12 +320,14 @@ def test_sigkill_mid_checkpoint_leaves_a_checkpoint_that_resumes(tmp_path):
         while not any(checkpoints.glob(".tmp-*")) and time.monotonic() < deadline:
             time.sleep(0.002)
         complete_before = Checkpointer(checkpoints).complete()
-        descendants = workers_of(proc)
+        # the workers, the fork server and the resource tracker: none outlives the learner
+        descendants = psutil.Process(proc.pid).children(recursive=True)
+        assert len(workers_of(proc)) >= 2 and any("forkserver" in command_line(p) for p in descendants)
         proc.kill()  # the main process only
         assert any(checkpoints.glob(".tmp-*")) and complete_before, "no checkpoint write to interrupt"
         proc.wait(10)
         gone, alive = psutil.wait_procs(descendants, timeout=5)
-        assert len(descendants) >= 2 and not alive, [command_line(p) for p in alive]
+        assert not alive, [command_line(p) for p in alive]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -381,6 +383,12 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+def _worker(line: str) -> bool:
+    """A worker's command line: spawned, or forked from the fork server (not the learner's
+    transient fork that is about to exec a helper)."""
+    return "spawn_main" in line or "multiprocessing.forkserver" in line
+
+
 @pytest.mark.parametrize(
     "signals, when, code",
     [((signal.SIGTERM,), "start-up", 143),  # the workers are still being spawned
@@ -392,9 +400,9 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
     run_dir, shm = tmp_path / "run", shm_entries()
     proc = launch(run_dir, "total_frames=100000", *LIGHT)
     try:
-        if when == "start-up":  # the collector's spawned workers exist, none has reported ready
+        if when == "start-up":  # the collector's workers exist, none has reported ready
             deadline = time.monotonic() + 60
-            while not any("spawn_main" in command_line(p) for p in workers_of(proc)) and time.monotonic() < deadline:
+            while not any(_worker(command_line(p)) for p in workers_of(proc)) and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
         else:

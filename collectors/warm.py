@@ -1,0 +1,108 @@
+"""Workers forked from a warm process instead of spawned cold.
+
+A spawned worker is a fresh interpreter that imports torch, tensordict, torchrl, gymnasium and
+MuJoCo before it steps an env: seconds of CPU each, paid again at every restart. With
+``multiprocessing``'s fork server the imports are paid once, by one server process, and every
+worker is a ``fork()`` of it. TorchRL's collectors take the start method that is set globally
+(``torchrl._utils._get_default_mp_start_method``), so the collector is built inside
+``start_method``.
+
+Why a fork of the server is safe: the server is itself a fresh interpreter, started by ``exec``
+from the learner, not a fork of it. It inherits none of the learner's threads, CUDA state or
+tensors, and it only imports modules (none of those below starts a thread:
+``tests/test_startup.py`` checks it) before it forks. What a worker needs from the learner (the
+policy, the buffer's shared storages) still reaches it pickled, as with spawn.
+
+What changes for the guarantees, as workers are the server's children, not the learner's:
+- a worker dies with the learner: the server exits when the learner's end of its pipe closes
+  (the learner's exit, SIGKILL included), and each worker asks Linux for SIGKILL when its own
+  parent, the server, dies (``collectors.guard.die_with_parent``);
+- the learner still sees each worker's exit at once: the server reports every child's exit
+  status to the learner through the process's sentinel, so ``Process.exitcode`` and
+  ``is_alive()`` read as for a child;
+- the server is restarted by ``multiprocessing`` when it has died, so a restart after a failure
+  always finds one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import sys
+from multiprocessing import forkserver
+
+#: The modules a worker runs on, imported once by the fork server.
+PRELOAD = [
+    "torch",
+    "tensordict",
+    "torchrl.collectors",
+    "torchrl.envs",
+    "gymnasium",
+    "mujoco",
+    "gymnasium.envs.mujoco.mujoco_env",
+    "collectors.envs",
+    "collectors.nstep",
+    "collectors.rate_limiter",
+    "collectors.replay",
+    "collectors.supervisor",
+    "collectors.exploration",
+    "losses.networks",
+    "collectors.server_exit",
+]
+
+START_METHODS = ("forkserver", "spawn")
+
+
+def warm_up(start: str) -> int:
+    """Start the fork server with ``PRELOAD`` imported, when ``start`` is "forkserver"; returns
+    the pid of the process that will fork the workers (the learner's own for "spawn").
+
+    It returns at once: the server imports in the background while the learner builds its
+    networks and buffer. A server started earlier in this process is reused while the
+    environment variables and ``sys.path`` it started with are still the learner's: a worker
+    forked from it sees those, where a spawned one would see the learner's current ones, so
+    after a change the server is started again.
+    """
+    if start != "forkserver":
+        return os.getpid()
+    server = forkserver._forkserver
+    started_with = (dict(os.environ), list(sys.path))
+    if server._forkserver_pid is not None and _server_started_with.get(server._forkserver_pid) != started_with:
+        server._stop()
+    # "__main__": the user's script, imported once by the server as a spawned worker would
+    # import it (under ``if __name__ == "__main__":`` its training does not run there)
+    forkserver.set_forkserver_preload(PRELOAD + ["__main__"])
+    forkserver.ensure_running()
+    _server_started_with.setdefault(server._forkserver_pid, started_with)
+    return server._forkserver_pid
+
+
+#: The environment and ``sys.path`` each fork server of this process started with, by pid.
+_server_started_with: dict[int, tuple[dict, list]] = {}
+
+
+def wait_ready(start: str) -> None:
+    """Return once the fork server has finished its imports, by forking one process that does
+    nothing.
+
+    A worker's ``Process.start()`` blocks until the server forks it; a signal that cuts that wait
+    leaves a child the learner never heard of, which fails on the learner's semaphores once the
+    learner has gone. Waited for here, the imports leave no such window for a worker.
+    """
+    if start == "forkserver":
+        probe = multiprocessing.get_context("forkserver").Process(target=os.getpid, daemon=True)
+        probe.start()
+        probe.join()
+
+
+@contextlib.contextmanager
+def start_method(start: str):
+    """The global start method set to ``start`` while TorchRL builds a collector, then set back:
+    a user's own ``multiprocessing`` is left as it found it."""
+    previous = multiprocessing.get_start_method(allow_none=True)
+    multiprocessing.set_start_method(start, force=True)
+    try:
+        yield
+    finally:
+        multiprocessing.set_start_method(previous, force=True)

@@ -1,0 +1,63 @@
+"""Workers forked from the warm fork server: what it holds, what the workers get from it."""
+
+from __future__ import annotations
+
+import os
+
+import psutil
+import pytest
+import torch
+
+from collectors.warm import PRELOAD, start_method, wait_ready, warm_up
+from pipeline.checkpoint import Checkpointer, read_leaf
+from helpers import run
+
+
+def test_the_fork_server_is_a_fresh_interpreter_holding_no_thread_once_its_imports_are_done():
+    """A fork copies one thread only: a lock that another thread held at the fork would stay
+    locked in every worker. The server must also not be a fork of the learner (its tensors)."""
+    pid = warm_up("forkserver")
+    wait_ready("forkserver")
+    server = psutil.Process(pid)
+    assert server.ppid() == os.getpid()
+    assert "from multiprocessing.forkserver import main" in " ".join(server.cmdline())  # exec'd, not forked
+    assert server.num_threads() == 1
+    maps = open(f"/proc/{pid}/maps").read()
+    assert "libtorch" in maps and "mujoco" in maps, "the workers' imports are the server's"
+    assert warm_up("forkserver") == pid, "one server serves every collector of the process"
+
+
+def test_a_changed_environment_gets_a_new_server(monkeypatch):
+    """A forked worker sees the server's environment, not the learner's: after a change the
+    server is started again, so that workers see what spawned ones would."""
+    pid = warm_up("forkserver")
+    monkeypatch.setenv("OFFPOLICY_TEST_VARIABLE", "1")
+    assert warm_up("forkserver") != pid
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+
+
+def test_the_start_method_is_set_for_the_collector_only():
+    import multiprocessing
+
+    before = multiprocessing.get_start_method(allow_none=True)
+    with start_method("spawn"):
+        assert multiprocessing.get_start_method() == "spawn"
+    assert multiprocessing.get_start_method(allow_none=True) == before
+
+
+@pytest.mark.parametrize("method", ["forkserver", "spawn"])
+def test_workers_draw_their_own_uniform_warm_up_actions(tmp_path, method):
+    """Workers forked from one server would share its random state: two workers would then
+    send the same "random" actions. Either start method trains and draws its own."""
+    summary = run(tmp_path, "total_frames=1000", "init_random_frames=800", f"collector.start_method={method}")
+    assert summary["exit_code"] == 0 and summary["updates"] > 0, summary
+    checkpoint = Checkpointer(tmp_path / "run" / "checkpoints").load_latest()
+    actions = read_leaf(checkpoint, ("action",))[:800].flatten()
+    assert len(torch.unique(actions)) == len(actions) == 800
+
+
+def test_the_preloaded_modules_exist():
+    """The server skips a module it cannot import without a word: a typo would only cost speed."""
+    import importlib.util
+
+    assert all(importlib.util.find_spec(name) is not None for name in PRELOAD)
