@@ -43,7 +43,8 @@ class WorkerSpec:
     the learner runs: ``collectors/warm.py``; a Ray actor has none: 0) and the learner's own
     (0: that same process); the niceness it takes, and the seed of its own random draws (the
     warm-up's uniform actions, the exploration noise), which a forked worker would otherwise
-    share with its siblings."""
+    share with its siblings; and the learner's environment variables, which a forked worker
+    would otherwise take from the fork server as it was when the server started."""
 
     worker: int
     fault_dir: Path
@@ -53,6 +54,7 @@ class WorkerSpec:
     share_model: bool = True
     learner_pid: int = 0
     seed: int | None = None
+    environ: dict[str, str] | None = None
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,9 @@ def make_env(
         if worker.seed is not None:
             torch.manual_seed(worker.seed)
             np.random.seed(worker.seed % 2**32)
+        if worker.environ is not None:
+            os.environ.clear()
+            os.environ.update(worker.environ)
     if num_envs > 1:
         envs = [_make_gym(env_id, worker, index, render) for index in range(num_envs)]
         if worker is None or worker.share_model:

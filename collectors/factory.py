@@ -3,7 +3,9 @@ handle the training loop drives it through (the Ray backend offers the same one)
 
 from __future__ import annotations
 
+import logging
 import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +18,8 @@ from collectors.nstep import NStepReturns
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from collectors.errors import WriteLockLost
 from collectors.warm import start_method, wait_ready, warm_up
+
+log = logging.getLogger("offpolicy")
 
 
 def make_collector(
@@ -55,7 +59,7 @@ def make_collector(
         env_factory(
             env_id, shape.envs_per_worker,
             WorkerSpec(worker, fault_dir, shape.non_finite, parent_pid, shape.nice, shape.share_model,
-                       learner_pid=os.getpid(), seed=worker_seed(shape.seed, worker)),
+                       learner_pid=os.getpid(), seed=worker_seed(shape.seed, worker), environ=dict(os.environ)),
             reads_episode_starts(policy),
         )
         for worker in range(shape.workers)
@@ -90,25 +94,50 @@ def worker_seed(seed: int, worker: int) -> int:
     return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 
-#: CPU seconds one worker takes to start (spawn, imports, env and policy built), and the wall
-#: seconds of the first one, which nothing runs beside (docs/reliability.md, "Worker start-up").
-START_CPU_S, FIRST_START_S = 9.2, 8.0
+#: By start method, the CPU seconds one worker takes to start (its envs and policy built; for
+#: spawn, a fresh interpreter's imports first) and the wall seconds before the first is ready
+#: (for the fork server, its own imports when it is not running yet): docs/reliability.md,
+#: "Worker start-up".
+START_COST_S = {"spawn": (9.2, 8.0), "forkserver": (0.1, 3.0)}
 
 
-def startup_estimate_s(workers: int, cores: int) -> float:
-    """Seconds ``workers`` spawned workers take to report ready on ``cores`` cores: they start
+def startup_estimate_s(workers: int, cores: int, start: str) -> float:
+    """Seconds ``workers`` workers take to report ready on ``cores`` cores: they start
     together, so past one per core they share the cores' time."""
-    return max(FIRST_START_S, START_CPU_S * workers / max(1, cores))
+    cpu_s, first_s = START_COST_S[start]
+    return max(first_s, cpu_s * workers / max(1, cores))
 
 
-def shutdown_collector(collector, timeout: float = 10.0) -> None:
-    """Stop the workers, then the weight-sync schemes.
+def most_workers(timeout: float, cores: int, start: str) -> int:
+    """The most workers that start within ``timeout`` s."""
+    cpu_s, first_s = START_COST_S[start]
+    return int(timeout * cores / cpu_s) if timeout >= first_s else 0
+
+
+#: Seconds the workers get to stop at a run's end or before a restart. A worker asked to close
+#: has sent its last batch into the buffer and has nothing left to write: TorchRL SIGTERMs one
+#: still alive at 80% of this and SIGKILLs it at 95%.
+SHUTDOWN_S = 3.0
+
+
+def shutdown_collector(collector, timeout: float = SHUTDOWN_S) -> None:
+    """Stop the workers within ``timeout`` s, then the weight-sync schemes; a worker that had to
+    be signalled is logged.
 
     TorchRL 0.14.1's ``shutdown()`` leaves its schemes to ``__del__``, whose ``Queue.put`` starts
     a feeder thread from inside garbage collection: that deadlocked a process here (py-spy:
     ``WeightSyncScheme.__del__`` → ``SharedMemWeightSyncScheme.shutdown`` → ``Thread.start``).
     """
+    procs = list(getattr(collector, "procs", ()))
+    running = [worker for worker, proc in enumerate(procs) if not proc._closed and proc.is_alive()]
     collector.shutdown(timeout=timeout)
+    for worker in running:
+        proc = procs[worker]
+        code = None if proc._closed else proc.exitcode
+        if code is None or code < 0:
+            how = "still alive" if code is None else f"ended by {signal.Signals(-code).name}"
+            log.warning("worker %d was still running %.1f s after being asked to stop: %s", worker,
+                        0.8 * timeout, how)
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
         scheme.shutdown()
 
@@ -171,5 +200,5 @@ class ProcessWorkers:
             if not proc._closed and proc.is_alive():
                 proc.kill()
 
-    def shutdown(self, timeout: float = 10.0) -> None:
+    def shutdown(self, timeout: float = SHUTDOWN_S) -> None:
         shutdown_collector(self.collector, timeout)

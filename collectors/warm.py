@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
-import sys
 from multiprocessing import forkserver
 
 #: The modules a worker runs on, imported once by the fork server.
@@ -59,27 +58,18 @@ def warm_up(start: str) -> int:
     the pid of the process that will fork the workers (the learner's own for "spawn").
 
     It returns at once: the server imports in the background while the learner builds its
-    networks and buffer. A server started earlier in this process is reused while the
-    environment variables and ``sys.path`` it started with are still the learner's: a worker
-    forked from it sees those, where a spawned one would see the learner's current ones, so
-    after a change the server is started again.
+    networks and buffer. A server started earlier in this process is reused: each worker it
+    forks still takes the learner's ``sys.path`` and working directory of the moment
+    (``multiprocessing`` sends them with the worker), and its environment variables too
+    (``collectors.envs.WorkerSpec.environ``), as a spawned worker would.
     """
     if start != "forkserver":
         return os.getpid()
-    server = forkserver._forkserver
-    started_with = (dict(os.environ), list(sys.path))
-    if server._forkserver_pid is not None and _server_started_with.get(server._forkserver_pid) != started_with:
-        server._stop()
     # "__main__": the user's script, imported once by the server as a spawned worker would
     # import it (under ``if __name__ == "__main__":`` its training does not run there)
     forkserver.set_forkserver_preload(PRELOAD + ["__main__"])
     forkserver.ensure_running()
-    _server_started_with.setdefault(server._forkserver_pid, started_with)
-    return server._forkserver_pid
-
-
-#: The environment and ``sys.path`` each fork server of this process started with, by pid.
-_server_started_with: dict[int, tuple[dict, list]] = {}
+    return forkserver._forkserver._forkserver_pid
 
 
 def wait_ready(start: str) -> None:

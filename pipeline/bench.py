@@ -540,7 +540,8 @@ def bench_startup(env_id: str, workers: int, start: str) -> dict:
     """One short ``offpolicy train`` from the command, its workers started by ``start``: seconds
     from the command to its first batch in the buffer and to its first update; one worker
     SIGKILLed once the learner trains, and the seconds from its failure being seen to the
-    restarted workers' first batch; then from the last update to the process's exit."""
+    restarted workers' first batch; then from the last update to the process's exit (the final
+    evaluation, of one episode, and checkpoint included)."""
     import subprocess
     import sys
 
@@ -552,7 +553,7 @@ def bench_startup(env_id: str, workers: int, start: str) -> dict:
         command = [sys.executable, "-m", "pipeline", "train", f"env={env_id}", f"run_dir={run_dir}",
                    f"collector.workers={workers}", "collector.envs_per_worker=1", f"collector.frames_per_batch={batch}",
                    f"collector.start_method={start}", f"init_random_frames={workers * batch}",
-                   f"total_frames={workers * batch * 4}", "utd_ratio=0.25", "compile=false", "eval_every=1000000000",
+                   f"total_frames={workers * batch * 4}", "utd_ratio=0.25", "compile=false", "eval_every=1000000000", "eval_episodes=1",
                    "logger.progress=false"]
         launched = time.time()
         proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -1024,7 +1025,8 @@ def _startup_part(args, report: dict, sections: list) -> None:
             f"{r['restart_s']:.1f} | {r['shutdown_s']:.2f} |" for r in runs]
     sections.append(f"Start-up ({args.env}, {os.cpu_count()} cores), seconds: from the command to the first batch "
                     "in the buffer and to the first update, a SIGKILLed worker's restart (its failure seen to the "
-                    "restarted workers' first batch), the last update to the process's exit\n\n"
+                    "restarted workers' first batch), the last update to the process's exit (a final evaluation of "
+                    "one episode and the checkpoint included)\n\n"
                     "| start method | workers | first batch | first update | restart | shutdown |\n|---|---|---|---|---|---|\n"
                     + "\n".join(rows))
 

@@ -36,7 +36,7 @@ from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
 from collectors.envs import CollectionShape, EnvInfo, Render, inspect_env, make_env
-from collectors.factory import START_CPU_S, startup_estimate_s
+from collectors.factory import most_workers, startup_estimate_s
 from collectors.rate_limiter import RateLimiter
 from collectors.replay import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since
 from collectors.supervisor import WorkerFailure
@@ -80,7 +80,7 @@ def train(cfg: TrainConfig) -> dict:
         if getattr(cfg, "machine_choice", ""):
             log.info(cfg.machine_choice)
         if process:
-            _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s)
+            _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s, cfg.collector.start_method)
         threads = torch.get_num_threads()
         try:
             if process:
@@ -94,15 +94,15 @@ def train(cfg: TrainConfig) -> dict:
             torch.set_num_threads(threads)  # the learner's (and TorchRL's) changes end with the run
 
 
-def _check_startup(workers: int, timeout: float) -> None:
+def _check_startup(workers: int, timeout: float, start: str) -> None:
     """Workers that could not all start within ``timeout`` would only time out and restart:
     refused before any starts."""
     cores = machine_cores()
-    needed = startup_estimate_s(workers, cores)
+    needed = startup_estimate_s(workers, cores, start)
     if needed > timeout:
         raise ConfigError(
-            f"collector.workers: {workers} workers take about {needed:.0f} s to start on {cores} cores, past "
-            f"collector.batch_timeout_s={timeout:g}; use at most {int(timeout * cores / START_CPU_S)} workers "
+            f"collector.workers: {workers} workers take about {needed:.0f} s to start ({start}) on {cores} cores, "
+            f"past collector.batch_timeout_s={timeout:g}; use at most {most_workers(timeout, cores, start)} workers "
             "(or collector.envs_per_worker for more envs), or raise collector.batch_timeout_s"
         )
 

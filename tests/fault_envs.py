@@ -9,6 +9,7 @@ that reaches the step fail, in whichever worker.
 from __future__ import annotations
 
 import os
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -68,6 +69,20 @@ class StartupFaultPendulum(PendulumEnv):
 
 
 gym.register("StartupFaultPendulum-v0", entry_point=StartupFaultPendulum, max_episode_steps=200)
+
+
+class HangOnClosePendulum(PendulumEnv):
+    """Pendulum whose ``close()`` in a worker process never returns: the worker cannot stop."""
+
+    def close(self):
+        import multiprocessing
+
+        if multiprocessing.parent_process() is not None:
+            time.sleep(3600)
+        super().close()
+
+
+gym.register("HangOnClosePendulum-v0", entry_point=HangOnClosePendulum, max_episode_steps=200)
 
 
 class Counter(gym.Env):

@@ -51,7 +51,8 @@ from helpers import FAST, SUMMARY_KEYS, children, run
         ("cuda_graphs=true compile=true device=cpu", "cuda_graphs"),
         ("device=cuda:x", "device"),
         ("device=cuda:99", "device"),  # with CUDA or without
-        ("collector.workers=100", "collector.workers"),  # more than can start within batch_timeout_s
+        ("collector.workers=100 collector.start_method=spawn", "collector.workers"),
+        ("collector.start_method=fork", "collector.start_method"),  # a fork of the learner would inherit its threads  # more than can start within batch_timeout_s
         ("replay.n_step=0", "replay.n_step"),
         ("replay.alpha=-0.5", "replay.alpha"),
         ("replay.beta=1.5", "replay.beta"),

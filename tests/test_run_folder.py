@@ -364,9 +364,10 @@ def test_ctrl_c_then_resume_starts_cleanly_with_the_exact_counts(tmp_path):
     assert not children()
 
 
-def test_more_workers_than_can_start_in_time_is_one_line_and_leaves_no_folder(tmp_path, capsys):
+@pytest.mark.parametrize("workers, start", [(100, "spawn"), (5000, "forkserver")])
+def test_more_workers_than_can_start_in_time_is_one_line_and_leaves_no_folder(tmp_path, capsys, workers, start):
     run_dir = tmp_path / "run"
-    assert main(["train", "collector.workers=100", f"run_dir={run_dir}"]) == 2
+    assert main(["train", f"collector.workers={workers}", f"collector.start_method={start}", f"run_dir={run_dir}"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "collector.workers" in err and "batch_timeout_s" in err, err
     assert not run_dir.exists() and not children()

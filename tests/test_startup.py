@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import os
+import time
 
 import psutil
 import pytest
 import torch
 
+from collectors.factory import SHUTDOWN_S
 from collectors.warm import PRELOAD, start_method, wait_ready, warm_up
 from pipeline.checkpoint import Checkpointer, read_leaf
-from helpers import run
+from helpers import children, run
 
 
 def test_the_fork_server_is_a_fresh_interpreter_holding_no_thread_once_its_imports_are_done():
@@ -25,15 +27,6 @@ def test_the_fork_server_is_a_fresh_interpreter_holding_no_thread_once_its_impor
     maps = open(f"/proc/{pid}/maps").read()
     assert "libtorch" in maps and "mujoco" in maps, "the workers' imports are the server's"
     assert warm_up("forkserver") == pid, "one server serves every collector of the process"
-
-
-def test_a_changed_environment_gets_a_new_server(monkeypatch):
-    """A forked worker sees the server's environment, not the learner's: after a change the
-    server is started again, so that workers see what spawned ones would."""
-    pid = warm_up("forkserver")
-    monkeypatch.setenv("OFFPOLICY_TEST_VARIABLE", "1")
-    assert warm_up("forkserver") != pid
-    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
 
 
 def test_the_start_method_is_set_for_the_collector_only():
@@ -61,3 +54,12 @@ def test_the_preloaded_modules_exist():
     import importlib.util
 
     assert all(importlib.util.find_spec(name) is not None for name in PRELOAD)
+
+
+def test_a_worker_that_cannot_stop_is_killed_within_the_bound_and_named(tmp_path, caplog):
+    """The run's end waits at most ``SHUTDOWN_S`` for a worker: its last batch is in already."""
+    summary = run(tmp_path, "env=fault_envs:HangOnClosePendulum-v0", "total_frames=1000", "eval_every=100000")
+    assert summary["exit_code"] == 0 and summary["frames"] == 1000, summary
+    assert "worker 0 was still running" in caplog.text or "worker 1 was still running" in caplog.text, caplog.text
+    assert time.time() - summary["last_update_at"] < SHUTDOWN_S + 5
+    assert not children()
