@@ -9,6 +9,8 @@ from __future__ import annotations
 import copy
 import inspect
 import logging
+import threading
+import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -126,13 +128,67 @@ class Learner:
             else:
                 self._forward = torch.compile(loss, options=options)
         self.cuda_graphs = compile and cuda_graphs
+        self._compiling: threading.Thread | None = None
+        self._compile_failed: BaseException | None = None
         self.updates = 0
         self.version = 0
         self._actor_term_seen = False
         self._checked_isolation = False
 
+    def compile_ahead(self, batch: TensorDictBase) -> bool:
+        """Compile the CPU update on ``batch`` (one like those it will train on) in a thread, while
+        the workers start and collect the warm-up frames and the learner has nothing to do.
+
+        Until ``compiled()`` is true no update may run: TorchRL's losses set process-wide modes
+        (the exploration type) around their forward, which a trace in another thread would read
+        mid-change. The thread only traces and runs the step (loss and gradients, discarded):
+        the parameters, the optimizer and the update count are untouched. False, with nothing
+        started, when there is nothing to compile ahead (eager, or a GPU learner, whose CUDA graphs
+        belong to the thread that records them).
+        """
+        if self._step == self._loss_and_grads or self._compiling is not None:
+            return False
+        trial = batch.clone().to(self.device)
+        self._compiling = threading.Thread(target=self._compile, args=(trial,), name="offpolicy-compile", daemon=True)
+        self._compiling.start()
+        return True
+
+    def _compile(self, batch: TensorDictBase) -> None:
+        """Trace and compile every version of the step the loss has (TD3's delayed actor has two):
+        called until a call compiles nothing new. The first batch's check comes first: a loss's
+        first forward sets attributes that the trace would otherwise guard on unset."""
+        counters = torch._dynamo.utils.counters["stats"]
+        try:
+            if not self._checked_isolation:
+                self._check_isolation(batch)
+            for _ in range(4):
+                graphs = counters["unique_graphs"]
+                self._step(batch.clone())
+                if counters["unique_graphs"] == graphs:
+                    break
+        except BaseException as err:  # a missing compiler, an unsupported op: the eager step serves
+            self._compile_failed = err
+
+    def compiled(self, timeout: float | None = None) -> bool:
+        """Whether no compilation started by ``compile_ahead`` is still running, after waiting up
+        to ``timeout`` s for it; when it has failed, the eager step takes over, with a warning."""
+        if self._compiling is None:
+            return True
+        self._compiling.join(timeout)
+        if self._compiling.is_alive():
+            return False
+        self._compiling = None
+        if isinstance(self._compile_failed, ConfigError):  # the loss fails on the batch: no run
+            raise self._compile_failed
+        if self._compile_failed is not None:
+            log.warning("compile: the update could not be compiled (%s); it runs eager",
+                        described(self._compile_failed))
+            self._step, self._compile_failed = self._loss_and_grads, None
+        return True
+
     def update(self, batch: TensorDictBase) -> TensorDict:
         """One gradient step on ``batch``; returns the detached scalar terms and diagnostics."""
+        self.compiled()  # a compilation started ahead: the step waits for it
         batch = batch.to(self.device, non_blocking=True)
         if not self._checked_isolation:
             self._check_isolation(batch)
@@ -272,6 +328,15 @@ def check_writes_priority(loss: LossModule, batch: TensorDictBase) -> None:
     if key not in trial.keys(include_nested=True):
         raise ConfigError(f"replay.prioritized: {type(loss).__name__} writes no {key!r} into its batch, "
                           "so the priorities would never change; use a loss that does, or replay.prioritized=false")
+
+
+def inductor_cache_dir() -> str:
+    """Where Inductor keeps its compiled kernels and graphs between runs
+    (``TORCHINDUCTOR_CACHE_DIR``). A cache entry is keyed by the graph, the options and the torch
+    version: after an upgrade or a change of the loss it is missed, never reused wrongly."""
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    return cache_dir()
 
 
 def policy_lag(frames: TensorDictBase, version: int) -> float:

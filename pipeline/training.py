@@ -46,7 +46,7 @@ from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import EVAL_SEED, evaluate
-from pipeline.learner import check_writes_priority, policy_lag
+from pipeline.learner import check_writes_priority, inductor_cache_dir, policy_lag
 from pipeline.machine import cores as machine_cores
 from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
@@ -193,6 +193,7 @@ class TrainingRun:
         self.stats = SessionStats(self.progress.frames, self.learner.updates, cfg.total_frames)
         self.wall_before = self.progress.wall_time_s
         self.written = self.replay_buffer.write_count  # the frames read for returns and lag so far
+        self.compile_started: float | None = None  # when compile_ahead started (0: nothing to compile)
         self.workers: Workers | None = None  # started at the loop's top, and again after a failure
         self.stop = StopSignals()
         self.exit_code, self.error, self.batch = 0, "", None
@@ -269,15 +270,38 @@ class TrainingRun:
         """Count the batch's frames; read the returns and policy lag of the frames written since."""
         new_frames = self.limiter.frames - self.progress.frames
         self.stats.batch_arrived()
+        if self.compile_started is None:
+            self._compile_ahead()
         fresh, self.written = self.workers.on_buffer(partial(written_since, self.replay_buffer, self.written))
         if fresh is not None:
             self.stats.train_returns += episode_returns(fresh)
             self.stats.lags.append(policy_lag(fresh, self.learner.version))
         self.progress.frames += new_frames
 
+    def _compile_ahead(self) -> None:
+        """At the first batch, the update compiled on a batch of it in the background: the
+        workers go on collecting the warm-up frames meanwhile (``Learner.compile_ahead``)."""
+        trial = self.workers.on_buffer(self.replay_buffer.sample)[: self.cfg.algo.batch_size]
+        self.compile_started = time.monotonic() if self.learner.compile_ahead(trial) else 0.0
+        if self.compile_started:
+            log.info("compiling the update while the workers collect (Inductor's cache, reused by later "
+                     "runs: %s)", inductor_cache_dir())
+
+    def _wait_for_compilation(self) -> None:
+        """The first update (or evaluation) waits for the compilation started ahead: worker
+        failures are raised and signals taken meanwhile, as no update is under way."""
+        if self.learner.compiled(timeout=0):
+            return
+        log.info("the first update waits for the compilation (%.0f s so far)", time.monotonic() - self.compile_started)
+        while not self.learner.compiled(timeout=0.5):
+            self.workers.check()
+        log.info("compiled in %.0f s", time.monotonic() - self.compile_started)
+
     def train_due(self) -> None:
         """The updates the frames admit, each with the weights pushed every ``publish_every``."""
         learner = self.learner
+        if self.limiter.updates_due(self.progress.frames, learner.updates):
+            self._wait_for_compilation()
         for _ in range(self.limiter.updates_due(self.progress.frames, learner.updates)):
             self.stats.updating(learner.updates)
             with self.stop.deferred():
@@ -429,6 +453,7 @@ class TrainingRun:
         """The same seeds at every evaluation, recorded: ``offpolicy eval`` of the checkpoint
         written with it draws the same episodes, and gets the same figure."""
         progress, video = self.progress, self.cfg.logger.video
+        self._wait_for_compilation()  # its trace reads the exploration mode an evaluation sets
         self.learner.load_actor(self.eval_policy.module[0])
         seed = self.cfg.seed + EVAL_SEED
         result = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000, seed=seed,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -92,6 +93,10 @@ def launch(run_dir: Path, *overrides: str, env: dict | None = None) -> subproces
     )
     proc.stderr_log = log
     return proc
+
+
+def summary_of(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
 
 
 def stderr_of(proc: subprocess.Popen) -> str:

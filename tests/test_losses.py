@@ -1047,6 +1047,49 @@ def test_compiled_learner_takes_the_eager_steps(kind):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-5, msg=key)
 
 
+@pytest.mark.parametrize("kind", ["sac", "td3"])
+def test_compiling_ahead_touches_no_state_and_leaves_nothing_to_compile_at_the_updates(kind, monkeypatch):
+    """``compile_ahead`` traces the step in a thread while the workers start: the parameters,
+    optimizer and counts stay as they were, and every version of the step (TD3's two phases) is
+    compiled by the time ``compiled()`` is true."""
+    from torch._dynamo.testing import CompileCounter
+
+    from pipeline.learner import Learner
+
+    counter, compile = CompileCounter(), torch.compile
+    monkeypatch.setattr(torch, "compile", lambda model, options=None: compile(model, backend=counter))
+    torch._dynamo.reset()
+    loss = _build(kind, policy_delay=2) if kind == "td3" else _build(kind)
+    learner = Learner(loss, lr=1e-2, tau=0.5, device=torch.device("cpu"), compile=True)
+    before = {k: v.clone() for k, v in learner.loss.state_dict().items()}
+    batch = make_batch(32)
+    assert learner.compile_ahead(batch) and not learner.compile_ahead(batch)
+    assert learner.compiled(timeout=120)
+    assert learner.updates == 0 and not learner.optimizer.state
+    for key, value in learner.loss.state_dict().items():
+        torch.testing.assert_close(value, before[key], rtol=0, atol=0, msg=key)
+    frames = counter.frame_count
+    assert frames >= (2 if kind == "td3" else 1)
+    for _ in range(4):
+        learner.update(batch)
+    assert counter.frame_count == frames, "an update compiled what the thread had not"
+
+
+def test_a_compilation_that_fails_ahead_leaves_the_eager_update_with_a_warning(caplog):
+    from pipeline.learner import Learner
+
+    learner = Learner(_build("sac"), lr=1e-2, tau=0.5, device=torch.device("cpu"), compile=True)
+
+    def no_compiler(batch):
+        raise RuntimeError("no C++ compiler")
+
+    learner._step = no_compiler
+    assert learner.compile_ahead(make_batch(32)) and learner.compiled(timeout=60)
+    assert "could not be compiled (RuntimeError: no C++ compiler); it runs eager" in caplog.text
+    learner.update(make_batch(32))
+    assert learner.updates == 1
+
+
 @pytest.mark.slow
 def test_a_process_compiles_more_than_eight_losses(monkeypatch):
     """TorchRL wraps every loss's forward in one function, of which dynamo kept 8 compiled

@@ -24,7 +24,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
-from helpers import (children, claimed_frames, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of,
+from helpers import (children, claimed_frames, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of, summary_of,
                      wait_for_claims, workers_of)
 from collectors.replay import OwnedLock, WriteLockLost, make_replay_buffer
 from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verified
@@ -32,10 +32,6 @@ from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verifi
 #: Faults, not learning, are under test: a quarter of the updates, weights pushed every 25.
 LIGHT = ["utd_ratio=0.25", "publish_every=25"]
 SHORT = ["total_frames=1600", "eval_every=100000", *LIGHT]
-
-
-def summary_of(run_dir: Path) -> dict:
-    return json.loads((run_dir / "summary.json").read_text())
 
 
 def buffer_sizes(run_dir: Path) -> list[float]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import psutil
@@ -12,7 +13,7 @@ import torch
 from collectors.factory import SHUTDOWN_S
 from collectors.warm import PRELOAD, start_method, wait_ready, warm_up
 from pipeline.checkpoint import Checkpointer, read_leaf
-from helpers import children, run
+from helpers import children, launch, run, stderr_of, summary_of
 
 
 def test_the_fork_server_is_a_fresh_interpreter_holding_no_thread_once_its_imports_are_done():
@@ -63,3 +64,27 @@ def test_a_worker_that_cannot_stop_is_killed_within_the_bound_and_named(tmp_path
     assert "worker 0 was still running" in caplog.text or "worker 1 was still running" in caplog.text, caplog.text
     assert time.time() - summary["last_update_at"] < SHUTDOWN_S + 5
     assert not children()
+
+
+def test_sigint_during_the_first_compilation_ends_the_run_at_once_with_its_checkpoint(tmp_path):
+    """Inductor's first compilation (a cold cache: tens of seconds on 2 cores) runs beside the
+    loop, which takes a signal as ever: Ctrl-C used to wait for the compiled update to end."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, "compile=true", "total_frames=100000", "eval_every=100000",
+                  env={"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")})
+    try:
+        deadline = time.monotonic() + 120
+        while "compiling the update" not in stderr_of(proc) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert "compiling the update" in stderr_of(proc), stderr_of(proc)[-2000:]
+        time.sleep(1)
+        assert "compiled in" not in stderr_of(proc), "the cache was warm: nothing to interrupt"
+        start = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 130, stderr_of(proc)[-2000:]
+        assert time.monotonic() - start < 10
+        assert Checkpointer(run_dir / "checkpoints").latest() is not None
+        assert summary_of(run_dir)["updates"] == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
