@@ -579,6 +579,38 @@ def bench_startup(env_id: str, workers: int, start: str) -> dict:
     }
 
 
+def bench_ready(env_id: str, workers: int, start: str) -> dict:
+    """Seconds from the learner asking for ``workers`` workers of 4 envs (the collector's
+    constructor) to every one reporting ready, and to the first batch; the fork server already
+    running, as it is by then in a run (it starts with the command)."""
+    from collectors.envs import CollectionShape
+    from collectors.factory import make_collector, shutdown_collector
+    from collectors.replay import make_replay_buffer
+    from collectors.supervisor import started
+    from collectors.warm import start_method, wait_ready, warm_up
+    from pipeline.builder import make_learner, make_loss, make_worker_policy
+    from pipeline.config import compose
+
+    cfg = compose([f"env={env_id}", "device=cpu", "compile=false"])
+    info = inspect_env(env_id)
+    policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
+    with tempfile.TemporaryDirectory() as tmp, start_method(start):
+        tmp = Path(tmp)
+        replay_buffer = make_replay_buffer(10_000, 256, tmp / "buffer")
+        (tmp / "faults").mkdir()
+        warm_up(start)
+        wait_ready(start)
+        shape = CollectionShape(workers, 4, 256, False, init_random_frames=0, seed=0, start_method=start)
+        asked = time.perf_counter()
+        collector = started(partial(make_collector, env_id, policy, replay_buffer, shape, fault_dir=tmp / "faults"), 900)
+        ready = time.perf_counter() - asked
+        next(iter(collector))
+        first = time.perf_counter() - asked
+        shutdown_collector(collector)
+    settle()
+    return {"env": env_id, "workers": workers, "start_method": start, "ready_s": ready, "first_batch_s": first}
+
+
 def _workers_of(pid: int) -> list:
     """The worker processes under learner ``pid``: spawned, or forked by its fork server (not the
     server itself, nor the resource tracker)."""
@@ -1018,17 +1050,20 @@ def _peers_part(args, report: dict, sections: list) -> None:
 
 
 def _startup_part(args, report: dict, sections: list) -> None:
-    """A short run's start-up, restart and shutdown for 1 to 8 workers, each start method."""
-    report["startup"] = runs = [bench_startup(args.env, workers, start)
-                                for workers in (1, 2, 4, 8) for start in START_METHODS]
-    rows = [f"| {r['start_method']} | {r['workers']} | {r['first_batch_s']:.1f} | {r['first_update_s']:.1f} | "
-            f"{r['restart_s']:.1f} | {r['shutdown_s']:.2f} |" for r in runs]
-    sections.append(f"Start-up ({args.env}, {os.cpu_count()} cores), seconds: from the command to the first batch "
-                    "in the buffer and to the first update, a SIGKILLed worker's restart (its failure seen to the "
-                    "restarted workers' first batch), the last update to the process's exit (a final evaluation of "
-                    "one episode and the checkpoint included)\n\n"
-                    "| start method | workers | first batch | first update | restart | shutdown |\n|---|---|---|---|---|---|\n"
-                    + "\n".join(rows))
+    """For 1 to 8 workers and each start method: a collector's readiness in the learner, then a
+    short run's start-up, restart and shutdown from the command."""
+    ready = [bench_ready(args.env, workers, start) for workers in (1, 2, 4, 8) for start in START_METHODS]
+    runs = [bench_startup(args.env, workers, start) for workers in (1, 2, 4, 8) for start in START_METHODS]
+    report["startup"] = {"ready": ready, "runs": runs}
+    rows = [f"| {r['start_method']} | {r['workers']} | {q['ready_s']:.2f} | {r['first_batch_s']:.1f} | "
+            f"{r['first_update_s']:.1f} | {r['restart_s']:.1f} | {r['shutdown_s']:.2f} |" for q, r in zip(ready, runs)]
+    sections.append(f"Start-up ({args.env}, {os.cpu_count()} cores), seconds: the learner asking for the workers (4 "
+                    "envs each) to all of them ready; from the command to the first batch in the buffer and to the "
+                    "first update; a SIGKILLed worker's restart (its failure seen to the restarted workers' first "
+                    "batch); the last update to the process's exit (a final evaluation of one episode and the "
+                    "checkpoint included)\n\n"
+                    "| start method | workers | ready | first batch | first update | restart | shutdown |\n"
+                    "|---|---|---|---|---|---|---|\n" + "\n".join(rows))
 
 
 def _checkpoint_part(args, report: dict, sections: list) -> None:

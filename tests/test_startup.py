@@ -88,3 +88,16 @@ def test_sigint_during_the_first_compilation_ends_the_run_at_once_with_its_check
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_the_startup_bench_measures_a_restart_from_the_command():
+    """``offpolicy bench --parts startup``: every figure measured, the worker it killed restarted."""
+    from pipeline.bench import bench_ready, bench_startup
+
+    ready = bench_ready("Pendulum-v1", 1, "forkserver")
+    assert 0 < ready["ready_s"] <= ready["first_batch_s"] < 60, ready
+    run = bench_startup("Pendulum-v1", 1, "forkserver")
+    assert run["exit_code"] == 0, run
+    assert 0 < run["first_batch_s"] <= run["first_update_s"] < 60 and 0 < run["restart_s"] < 60, run
+    assert 0 < run["shutdown_s"] < 30, run
+    assert not children()
