@@ -21,13 +21,15 @@ USAGE = """usage: offpolicy train [key=value ...]   train (Hydra-style overrides
 
 def _train_help() -> str:
     from pipeline.algos import ALGORITHMS
-    from pipeline.config import field_docs
+    from pipeline.config import dotlist, field_docs, presets
 
     rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
     groups = [f"  algo={name:<23} {' '.join(f'algo.{k}={v!r}' for k, v in a.config.items()) or 'the defaults below'}"
               for name, a in ALGORITHMS.items()]
+    chosen = [f"  algo={algo} env={env}: {dotlist(settings)}" for algo, env, settings in presets()]
     return ("usage: offpolicy train [key=value ...]\n\nGroups (each algo option's own values):\n" + "\n".join(groups)
-            + "\n\nFields:\n" + "\n".join(rows))
+            + "\n\nPresets (configs/presets/<algo>/<env>.yaml, applied unless preset=none; the command line's values "
+            "win):\n" + "\n".join(chosen) + "\n\nFields:\n" + "\n".join(rows))
 
 
 def _fail(message: str, code: int = 2) -> int:

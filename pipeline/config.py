@@ -158,6 +158,10 @@ class TrainConfig:
         "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "
         "(Inductor's cudagraph trees)", False
     )
+    preset: str = doc(
+        "the env's settings for this algorithm, configs/presets/<algo>/<env>.yaml, where the runs found better ones "
+        "than the algorithm's own: auto applies the one there is (each of its values can still be set), none leaves them", "auto"
+    )
     threads: int = doc("torch threads of the learner; 0: measured while it runs, 1 or as many as the process had, whichever updates faster (a GPU learner keeps the process's)", 0)
 
 
@@ -214,6 +218,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
                 cfg = hydra_compose("config", overrides=overrides)
             cfg = OmegaConf.merge(schema, cfg)
+            cfg, preset_choice = _with_preset(cfg, overrides)
         else:
             try:
                 loaded = OmegaConf.load(base)
@@ -226,6 +231,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
         config: TrainConfig = OmegaConf.to_object(cfg)
         # not a field: said by train() at start-up, after the checks, not saved with the config
         config.machine_choice = choose_defaults(config, _on_cuda(config.device))
+        config.preset_choice = preset_choice if base is None else ""
     except HydraException as err:
         if isinstance(err.__cause__, OmegaConfBaseException):  # a value the schema refuses
             raise ConfigError(_omegaconf_message(err.__cause__)) from None
@@ -236,6 +242,49 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     if base is not None:  # a resumed run's algo is the saved one
         _check_read(config.algo.name, overrides)
     return config
+
+
+PRESETS = CONFIG_DIR / "presets"
+PRESET_MODES = ("auto", "none")
+
+
+def preset_path(algo: str, env: str) -> Path:
+    return PRESETS / algo / f"{env}.yaml"
+
+
+def _with_preset(cfg, overrides: list[str]):
+    """``cfg`` with its env's preset for its algorithm under the values the command line gave,
+    and the line that says so (empty: none applied). A preset file holds ``settings`` (dotted
+    keys and values) and ``source`` (the runs that chose them)."""
+    if cfg.preset not in PRESET_MODES:
+        raise ConfigError(f"preset: {cfg.preset!r} is not supported; accepted: {', '.join(PRESET_MODES)}")
+    path = preset_path(cfg.algo.name, cfg.env)
+    if cfg.preset == "none" or not path.is_file():
+        return cfg, ""
+    try:
+        preset = OmegaConf.load(path)
+        settings, source = dict(preset.settings), str(preset.source)
+    except Exception as err:  # a file that does not read or lacks its keys
+        raise ConfigError(f"preset: {path} does not read as a preset ({type(err).__name__}: {err})") from None
+    given = {o.lstrip("+").partition("=")[0] for o in overrides}
+    applied = {key: value for key, value in settings.items() if key not in given}
+    try:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}" for k, v in applied.items()]))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"preset: {path}: {_omegaconf_message(err)}") from None
+    line = (f"preset for {cfg.env} ({path.relative_to(CONFIG_DIR.parent)}, from {source}): {dotlist(applied)} "
+            "(each can be set on the command line; preset=none leaves them)")
+    return cfg, line
+
+
+def dotlist(settings: dict) -> str:
+    """``settings`` as the command line would give them."""
+    return " ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items())
+
+
+def presets() -> list[tuple[str, str, dict]]:
+    """Every preset there is: (algo, env, settings)."""
+    return [(path.parent.name, path.stem, dict(OmegaConf.load(path).settings)) for path in sorted(PRESETS.glob("*/*.yaml"))]
 
 
 def _check_read(algo: str, overrides: list[str]) -> None:

@@ -77,8 +77,9 @@ def train(cfg: TrainConfig) -> dict:
         if process:
             warm_up(cfg.collector.start_method)  # its imports run while the learner builds its parts
         info = inspect_env(cfg.env)
-        if getattr(cfg, "machine_choice", ""):
-            log.info(cfg.machine_choice)
+        for said in (getattr(cfg, "preset_choice", ""), getattr(cfg, "machine_choice", "")):
+            if said:
+                log.info(said)
         if process:
             _check_startup(cfg.collector.workers, cfg.collector.batch_timeout_s, cfg.collector.start_method)
         threads = torch.get_num_threads()
