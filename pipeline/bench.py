@@ -627,6 +627,45 @@ def _workers_of(pid: int) -> list:
             if "spawn_main" in line(p) or (server in line(p) and server in line(p.parent()))]
 
 
+def bench_compile(env_id: str, updates: int = 500) -> dict:
+    """Seconds the CPU update's compilation takes with Inductor's cache empty (cold) and after
+    that (warm: the same update compiled before, by another process), and ms an update eager and
+    compiled; each in a fresh process (dynamo's own caches empty), 1 thread, sampling included."""
+    with tempfile.TemporaryDirectory() as cache:
+        runs = {mode: in_fresh_processes(_compile_cost_into, (env_id, mode, cache, updates), f"compile ({mode})")[0]
+                for mode in ("cold", "warm", "eager")}
+    return {"env": env_id, "compile_cold_s": runs["cold"]["compile_s"], "compile_warm_s": runs["warm"]["compile_s"],
+            "update_ms_eager": runs["eager"]["update_ms"], "update_ms_compiled": runs["warm"]["update_ms"]}
+
+
+def _compile_cost_into(queue, env_id: str, mode: str, cache: str, updates: int) -> None:
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache
+    from collectors.envs import make_env
+    from collectors.replay import make_replay_buffer
+    from pipeline.builder import make_learner, make_loss
+    from pipeline.config import compose
+
+    cfg = compose([f"env={env_id}", "device=cpu", f"compile={str(mode != 'eager').lower()}"])
+    learner = make_learner(cfg, make_loss(cfg, inspect_env(env_id)))
+    with tempfile.TemporaryDirectory() as tmp:
+        replay_buffer = make_replay_buffer(10_000, cfg.algo.batch_size, Path(tmp) / "buffer")
+        env = make_env(env_id, 1)
+        replay_buffer.extend(env.rollout(1000, break_when_any_done=False).reshape(-1))
+        batches = [replay_buffer.sample() for _ in range(updates + 2)]
+        start = time.perf_counter()
+        if learner.compile_ahead(batches[0]):
+            learner.compiled(None)
+        compile_s = time.perf_counter() - start
+        torch.set_num_threads(1)
+        for batch in batches[:2]:
+            learner.update(batch)
+        start = time.perf_counter()
+        for batch in batches[2:2 + updates]:
+            learner.update(batch)
+        update_ms = 1000 * (time.perf_counter() - start) / len(batches[2:2 + updates])
+    queue.put({"compile_s": compile_s, "update_ms": update_ms})
+
+
 def bench_checkpoint(env_id: str, frames: int) -> dict:
     """Seconds to write, verify and restore a checkpoint whose buffer holds ``frames`` frames of
     ``env_id`` (a random rollout's frames, repeated), and its size."""
@@ -890,7 +929,7 @@ def plot(collection: list[CollectionResult], learner: list[LearnerResult], path:
 
 
 #: What ``--parts`` takes.
-PARTS = {"simulator", "collection", "learner", "replay", "end_to_end", "ray", "startup", "checkpoint", "under-load",
+PARTS = {"simulator", "collection", "learner", "replay", "end_to_end", "ray", "startup", "compile", "checkpoint", "under-load",
          "peers"}
 
 
@@ -1066,6 +1105,18 @@ def _startup_part(args, report: dict, sections: list) -> None:
                     "|---|---|---|---|---|---|---|\n" + "\n".join(rows))
 
 
+def _compile_part(args, report: dict, sections: list) -> None:
+    """The CPU update's compilation, cold and warm, and what it saves an update."""
+    report["compile"] = c = bench_compile(args.env)
+    saved = c["update_ms_eager"] - c["update_ms_compiled"]
+    payback = (f"paid back twice after {2 * c['compile_cold_s'] / saved * 1000:,.0f} updates cold, "
+               f"{2 * c['compile_warm_s'] / saved * 1000:,.0f} warm" if saved > 0 else "never paid back")
+    sections.append(f"Compilation (SAC on {args.env}, B=256, 256 × 256, 1 thread): {c['compile_cold_s']:.1f} s with "
+                    f"Inductor's cache empty, {c['compile_warm_s']:.1f} s with the same update compiled before; "
+                    f"{c['update_ms_eager']:.2f} ms an update eager, {c['update_ms_compiled']:.2f} compiled "
+                    f"({saved:.2f} ms saved: {payback})")
+
+
 def _checkpoint_part(args, report: dict, sections: list) -> None:
     """A checkpoint's write, verification and restore times."""
     report["checkpoint"] = c = bench_checkpoint(args.env, args.checkpoint_frames)
@@ -1087,7 +1138,8 @@ def main(argv: list[str]) -> int:
                              "peers (SB3, SBX, TorchRL's sota SAC and ours with the defaults), "
                              "under-load (the default job alone and beside busy processes), "
                              "ray (the Ray backend, needs .[ray]), startup (a run's "
-                             "start-up, a worker's restart and the shutdown, per start method), checkpoint (a checkpoint's write, verify and restore time)")
+                             "start-up, a worker's restart and the shutdown, per start method), compile (the CPU update's "
+                             "compilation, cold and warm, and what it saves), checkpoint (a checkpoint's write, verify and restore time)")
     parser.add_argument("--checkpoint-frames", type=positive_int, default=1_000_000,
                         help="frames in the checkpoint part's buffer")
     parser.add_argument("--busy", type=_sizes, default=[1, 3],
@@ -1147,6 +1199,8 @@ def main(argv: list[str]) -> int:
         _peers_part(args, report, sections)
     if "startup" in parts:
         _startup_part(args, report, sections)
+    if "compile" in parts:
+        _compile_part(args, report, sections)
     if "checkpoint" in parts:
         _checkpoint_part(args, report, sections)
     text = "\n\n".join(sections)

@@ -152,7 +152,8 @@ class TrainConfig:
     device: str = doc("learner device: auto (cuda when present), cpu or cuda", "auto")
     compile: Optional[bool] = doc(
         "torch.compile the update (on a CPU, the loss and its gradients as one graph; on a GPU, the loss forward); "
-        "null: on a CPU learner when the run has 20,000 updates or more", None
+        "null: on a CPU learner when the run's updates pay for it twice over (about 22,000 with Inductor's cache cold, "
+        "4,800 when the same update was compiled before)", None
     )
     cuda_graphs: bool = doc(
         "with compile=true on a GPU: replay the update's forward and backward kernels as CUDA graphs "

@@ -129,6 +129,7 @@ class Learner:
                 self._forward = torch.compile(loss, options=options)
         self.cuda_graphs = compile and cuda_graphs
         self._compiling: threading.Thread | None = None
+        self._compiled_ahead = False
         self._compile_failed: BaseException | None = None
         self.updates = 0
         self.version = 0
@@ -146,12 +147,18 @@ class Learner:
         started, when there is nothing to compile ahead (eager, or a GPU learner, whose CUDA graphs
         belong to the thread that records them).
         """
-        if self._step == self._loss_and_grads or self._compiling is not None:
+        if not self.compiles_ahead:
             return False
         trial = batch.clone().to(self.device)
+        self._compiled_ahead = True
         self._compiling = threading.Thread(target=self._compile, args=(trial,), name="offpolicy-compile", daemon=True)
         self._compiling.start()
         return True
+
+    @property
+    def compiles_ahead(self) -> bool:
+        """Whether ``compile_ahead`` would start a compilation."""
+        return self._step != self._loss_and_grads and self._compiling is None and not self._compiled_ahead
 
     def _compile(self, batch: TensorDictBase) -> None:
         """Trace and compile every version of the step the loss has (TD3's delayed actor has two):
@@ -185,6 +192,11 @@ class Learner:
                         described(self._compile_failed))
             self._step, self._compile_failed = self._loss_and_grads, None
         return True
+
+    @property
+    def compiled_update(self) -> bool:
+        """Whether the step that runs is a compiled one (after ``compiled()``: not a failed one)."""
+        return self._step != self._loss_and_grads or self._forward is not self.loss
 
     def update(self, batch: TensorDictBase) -> TensorDict:
         """One gradient step on ``batch``; returns the detached scalar terms and diagnostics."""

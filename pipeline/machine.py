@@ -12,23 +12,52 @@ within the machine's drift of 16 (docs/performance.md, "The default shape: 4 env
 16"). More workers help only where collection is the bottleneck, on machines with cores to
 spare.
 
-Compilation pays from the updates it speeds up, and costs its time at the start: it is chosen
-on a CPU learner when the run has the updates to earn that back. The learner's threads are
+Compilation pays from the updates it speeds up, and costs its time at the start (less when
+Inductor's cache on disk holds the same update from an earlier run): it is chosen on a CPU
+learner when the run has the updates to earn that back. The learner's threads are
 measured while it runs (``threads=0``, pipeline/threads.py). Every choice is a field set to 0
 (or null) by default; a value given on the command line is kept.
 """
 
 from __future__ import annotations
 
+import hashlib
+import math
 import os
+from pathlib import Path
 
 #: Envs one worker steps as a vector env when ``collector.envs_per_worker=0``.
 ENVS_PER_WORKER = 4
 #: Cores per worker when ``collector.workers=0``: one worker up to 15 cores, two from 16.
 CORES_PER_WORKER = 8
-#: Updates a run needs before ``compile=null`` compiles a CPU learner: twice as many as pay back
-#: a compilation without Inductor's cache (docs/performance.md, "The default shape").
-COMPILE_UPDATES = 20_000
+#: The CPU update's compilation on 2 cores, in seconds, with Inductor's cache cold and with the
+#: same update compiled before; and the seconds it then saves each update (SAC on
+#: HalfCheetah-v5, B=256, 256 × 256: docs/performance.md, "Compilation").
+COMPILE_S = {"cold": 11.4, "warm": 2.5}
+SAVED_S = 0.00105
+
+
+def compile_updates(warm: bool) -> int:
+    """Updates a run needs before ``compile=null`` compiles a CPU learner: twice as many as pay
+    back its compilation, cold or ``warm``."""
+    return math.ceil(2 * COMPILE_S["warm" if warm else "cold"] / SAVED_S)
+
+
+def compile_key(cfg) -> str:
+    """What makes two runs' compiled updates the same graph: the torch version, the algorithm
+    and loss, the env (its shapes), the networks and the batch."""
+    import torch
+
+    a = cfg.algo
+    text = f"{torch.__version__} {a.name} {cfg.loss} {cfg.env} {a.width}x{a.depth} B{a.batch_size} {cfg.replay.prioritized}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def compiled_marker(cfg) -> Path:
+    """A file in Inductor's cache folder that says this update was compiled there before."""
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    return Path(cache_dir()) / "offpolicy" / compile_key(cfg)
 
 
 def cores() -> int:
@@ -49,7 +78,7 @@ def choose_defaults(cfg, on_cuda: bool) -> str:
         chosen.append(f"collector.envs_per_worker={collector.envs_per_worker}")
     if cfg.compile is None:
         updates = max(0, cfg.total_frames - max(cfg.init_random_frames, cfg.algo.batch_size)) * cfg.utd_ratio
-        cfg.compile = not on_cuda and updates >= COMPILE_UPDATES
+        cfg.compile = not on_cuda and updates >= compile_updates(warm=compiled_marker(cfg).exists())
         chosen.append(f"compile={str(cfg.compile).lower()}")
     if not chosen:
         return ""

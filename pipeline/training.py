@@ -47,7 +47,7 @@ from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, rest
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import EVAL_SEED, evaluate
 from pipeline.learner import check_writes_priority, inductor_cache_dir, policy_lag
-from pipeline.machine import cores as machine_cores
+from pipeline.machine import compiled_marker, cores as machine_cores
 from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
@@ -282,21 +282,29 @@ class TrainingRun:
     def _compile_ahead(self) -> None:
         """At the first batch, the update compiled on a batch of it in the background: the
         workers go on collecting the warm-up frames meanwhile (``Learner.compile_ahead``)."""
-        trial = self.workers.on_buffer(self.replay_buffer.sample)[: self.cfg.algo.batch_size]
-        self.compile_started = time.monotonic() if self.learner.compile_ahead(trial) else 0.0
-        if self.compile_started:
-            log.info("compiling the update while the workers collect (Inductor's cache, reused by later "
-                     "runs: %s)", inductor_cache_dir())
+        if not self.learner.compiles_ahead:
+            self.compile_started = 0.0
+            return
+        if not len(self.replay_buffer):  # n-step windows still open: the next batch brings frames
+            return
+        self.learner.compile_ahead(self.workers.on_buffer(self.replay_buffer.sample)[: self.cfg.algo.batch_size])
+        self.compile_started = time.monotonic()
+        log.info("compiling the update while the workers collect (Inductor's cache, reused by later "
+                 "runs: %s)", inductor_cache_dir())
 
     def _wait_for_compilation(self) -> None:
         """The first update (or evaluation) waits for the compilation started ahead: worker
         failures are raised and signals taken meanwhile, as no update is under way."""
-        if self.learner.compiled(timeout=0):
-            return
-        log.info("the first update waits for the compilation (%.0f s so far)", time.monotonic() - self.compile_started)
-        while not self.learner.compiled(timeout=0.5):
-            self.workers.check()
-        log.info("compiled in %.0f s", time.monotonic() - self.compile_started)
+        if not self.learner.compiled(timeout=0):
+            log.info("the first update waits for the compilation (%.0f s so far)", time.monotonic() - self.compile_started)
+            while not self.learner.compiled(timeout=0.5):
+                self.workers.check()
+            log.info("compiled in %.0f s", time.monotonic() - self.compile_started)
+        if self.compile_started and self.learner.compiled_update:
+            self.compile_started = 0.0
+            marker = compiled_marker(self.cfg)  # the next run's compile=null counts on the cache
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
 
     def train_due(self) -> None:
         """The updates the frames admit, each with the weights pushed every ``publish_every``."""

@@ -170,3 +170,12 @@ def test_a_bad_set_up_stops_the_learning_grid_before_any_run_trains(tmp_path, ca
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "algo=ddpg" in err and "algo.policy_delay" in err, err
     assert not list(tmp_path.iterdir()), "no run may start"
+
+
+@pytest.mark.slow
+def test_the_compile_bench_finds_a_warm_compilation_cheaper_than_a_cold_one():
+    from pipeline.bench import bench_compile
+
+    c = bench_compile("Pendulum-v1", updates=50)
+    assert 0 < c["compile_warm_s"] < c["compile_cold_s"], c
+    assert c["update_ms_eager"] > 0 and c["update_ms_compiled"] > 0, c

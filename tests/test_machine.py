@@ -21,15 +21,39 @@ def test_the_shape_follows_the_core_count(monkeypatch, cores, workers):
     assert cfg.collector.frames_per_batch % cfg.collector.envs_per_worker == 0
 
 
-@pytest.mark.parametrize("frames, compiled", [(12_000, False), (20_000, False), (21_000, True), (1_000_000, True)])
-def test_a_cpu_learner_compiles_when_the_run_is_long_enough(frames, compiled):
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """An Inductor cache of the test's own: empty, as on a fresh machine."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    return tmp_path / "inductor"
+
+
+@pytest.mark.parametrize("margin, compiled", [(-1, False), (0, True), (1_000_000, True)])
+@pytest.mark.parametrize("warm", [False, True])
+def test_a_cpu_learner_compiles_when_the_run_pays_for_it(cache, margin, compiled, warm):
+    """The updates needed are fewer when the same update was compiled into the cache before."""
+    if warm:
+        marker = machine.compiled_marker(compose(["device=cpu", "compile=false"]))
+        marker.parent.mkdir(parents=True)
+        marker.touch()
+    frames = 1_000 + machine.compile_updates(warm) + margin  # the default init_random_frames first
     assert compose([f"total_frames={frames}", "device=cpu"]).compile is compiled
+    assert machine.compile_updates(True) < machine.compile_updates(False)
 
 
-def test_the_updates_counted_are_the_runs_own():
+def test_an_update_compiled_before_is_one_of_the_same_shapes(cache):
+    key = machine.compile_key
+    assert key(compose(["device=cpu"])) == key(compose(["device=cpu", "seed=3", "total_frames=50000"]))
+    assert key(compose(["device=cpu"])) != key(compose(["device=cpu", "env=HalfCheetah-v5"]))
+    assert key(compose(["device=cpu"])) != key(compose(["device=cpu", "algo.width=64"]))
+
+
+def test_the_updates_counted_are_the_runs_own(cache):
     """Half an update a frame halves the updates that pay for the compilation."""
-    assert compose(["total_frames=30000", "utd_ratio=0.5", "device=cpu"]).compile is False
-    assert compose(["total_frames=30000", "init_random_frames=15000", "device=cpu"]).compile is False
+    frames = 1_000 + machine.compile_updates(False)
+    assert compose([f"total_frames={frames}", "device=cpu"]).compile is True
+    assert compose([f"total_frames={frames}", "utd_ratio=0.5", "device=cpu"]).compile is False
+    assert compose([f"total_frames={frames}", "init_random_frames=15000", "device=cpu"]).compile is False
 
 
 def test_values_given_are_kept():
@@ -38,9 +62,9 @@ def test_values_given_are_kept():
     assert cfg.machine_choice == ""
 
 
-def test_the_choices_are_said_in_one_line(monkeypatch):
+def test_the_choices_are_said_in_one_line(monkeypatch, cache):
     monkeypatch.setattr(machine, "cores", lambda: 2)
-    cfg = compose(["collector.workers=2", "total_frames=50000", "device=cpu"])
+    cfg = compose(["collector.workers=2", f"total_frames={2_000 + machine.compile_updates(False)}", "device=cpu"])
     assert cfg.machine_choice == (f"chosen for 2 cores: collector.envs_per_worker={machine.ENVS_PER_WORKER} "
                                   "compile=true (each can be set on the command line)")
 
