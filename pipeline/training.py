@@ -3,7 +3,7 @@
 ``TrainingRun.run()`` is the loop, in named steps:
 
     for each batch a worker has written into the shared buffer:
-        collect      count its frames, read its returns and policy lag
+        count_batch  count its frames, read its returns and policy lag
         train_due    the updates the rate limiter admits (a weight push every publish_every)
         release      raise the workers' insert gate to what the updates consumed
         periodic     log, evaluate, checkpoint when due
@@ -163,7 +163,7 @@ class TrainingRun:
         )
         if replay.prioritized:
             check_writes_priority(self.learner.loss, probe_batch(cfg.env))
-        self.batches = BatchesAhead(self.replay_buffer, cfg.algo.batch_size, self.learner.device)
+        self.sampler = BatchesAhead(self.replay_buffer, cfg.algo.batch_size, self.learner.device)
         self.checkpointer = Checkpointer(run_dir / "checkpoints")
         self.progress, self.lost_on_resume = Progress(), 0
         if resumed is not None:
@@ -234,7 +234,7 @@ class TrainingRun:
             self.workers = self._start_workers()
         for _ in self.workers.batches():
             self.stop.check()
-            self.collect()
+            self.count_batch()
             self.train_due()
             self.limiter.release(self.learner.updates)
             self.periodic()
@@ -255,20 +255,21 @@ class TrainingRun:
         workers = start_workers(
             cfg.collector.backend, cfg.env, self.policy, self.replay_buffer, self.limiter.gate, shape,
             fault_dir=self.fault_dir, timeout=cfg.collector.timeout_s, batch_timeout=cfg.collector.batch_timeout_s,
-            finished=self._finished, cpus_per_worker=cfg.ray.cpus_per_worker,
+            finished=self._release_when_all_in, cpus_per_worker=cfg.ray.cpus_per_worker,
         )
         self.tuner.apply()
         return workers
 
-    def _finished(self) -> bool:
+    def _release_when_all_in(self) -> bool:
         """Every frame is in; the workers still waiting at the gate are then let go, to stop."""
         if not self.limiter.all_in():
             return False
         self.limiter.close()
         return True
 
-    def collect(self) -> None:
-        """Count the batch's frames; read the returns and policy lag of the frames written since."""
+    def count_batch(self) -> None:
+        """Count the batch's frames; read the returns and policy lag of the frames written since;
+        at the first frames, start the update's compilation ahead."""
         new_frames = self.limiter.frames - self.progress.frames
         self.stats.batch_arrived()
         if self.compile_started is None:
@@ -325,7 +326,7 @@ class TrainingRun:
 
     def _sample(self):
         anneal_beta(self.replay_buffer, self.cfg.replay.beta, self.progress.frames / self.cfg.total_frames)
-        return self.batches()
+        return self.sampler()
 
     def _update(self, batch, on_buffer=lambda fn: fn()) -> None:
         """One update; with prioritized replay, the batch's slots then take its td_error."""
