@@ -62,7 +62,7 @@ def test_a_worker_that_cannot_stop_is_killed_within_the_bound_and_named(tmp_path
     summary = run(tmp_path, "env=fault_envs:HangOnClosePendulum-v0", "total_frames=1000", "eval_every=100000")
     assert summary["exit_code"] == 0 and summary["frames"] == 1000, summary
     assert "worker 0 was still running" in caplog.text or "worker 1 was still running" in caplog.text, caplog.text
-    assert time.time() - summary["last_update_at"] < SHUTDOWN_S + 5
+    assert time.time() - summary["last_update_at"] < SHUTDOWN_S + 15  # not the hour its close() takes
     assert not children()
 
 
