@@ -41,9 +41,9 @@ class WorkerSpec:
     """Who a worker's envs are, for their guards: its index, where faults go, the NaN policy; the
     pid of the process that starts it, whose death kills it (the learner, or the fork server
     the learner runs: ``collectors/warm.py``; a Ray actor has none: 0) and the learner's own
-    (0: that same process); the niceness it takes, and the seed of its own random draws (the
-    warm-up's uniform actions, the exploration noise), which a forked worker would otherwise
-    share with its siblings; and the learner's environment variables, which a forked worker
+    (0: that same process); the niceness it takes, and its own random seed (for the warm-up's
+    uniform actions and the exploration noise), without which forked workers would draw the
+    same numbers as their siblings; and the learner's environment variables, which a forked worker
     would otherwise take from the fork server as it was when the server started."""
 
     worker: int

@@ -17,7 +17,7 @@ from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_epis
 from collectors.nstep import NStepReturns
 from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
 from collectors.errors import WriteLockLost
-from collectors.warm import start_method, wait_ready, warm_up
+from collectors.warm import wait_ready, warm_up
 
 log = logging.getLogger("offpolicy")
 
@@ -33,7 +33,9 @@ def make_collector(
     pre_collect_hook=None,
 ):
     """``shape.workers`` processes, each stepping ``shape.envs_per_worker`` batched envs; forked
-    from a warm fork server, or spawned (``shape.start_method``: ``collectors/warm.py``).
+    from a warm fork server, or spawned (``shape.start_method``: ``collectors/warm.py``). Called
+    inside ``collectors.warm.start_method(shape.start_method)``, the context the buffer's locks
+    were made in too: TorchRL starts its workers with the global start method.
 
     Args:
         env_id: the gymnasium id each worker makes its envs from.
@@ -64,14 +66,7 @@ def make_collector(
         )
         for worker in range(shape.workers)
     ]
-    with start_method(shape.start_method):
-        collector = _collector(env_fns, policy, replay_buffer, shape, timeout, pre_collect_hook)
-    collector.set_seed(shape.seed)
-    return collector
-
-
-def _collector(env_fns, policy, replay_buffer, shape: CollectionShape, timeout: float, pre_collect_hook):
-    return Collector(
+    collector = Collector(
         env_fns,
         policy,
         num_collectors=shape.workers,
@@ -87,10 +82,13 @@ def _collector(env_fns, policy, replay_buffer, shape: CollectionShape, timeout: 
         weight_sync_schemes={"policy": BoundedWeightSync(timeout)},
         auto_register_policy_transforms=False,  # the envs track episode starts exactly when the policy reads them
     )
+    collector.set_seed(shape.seed)
+    return collector
 
 
 def worker_seed(seed: int, worker: int) -> int:
-    """The seed of worker ``worker``'s own random draws in a session seeded ``seed``."""
+    """Worker ``worker``'s own random seed (its warm-up actions, its exploration noise) in a
+    session seeded ``seed``."""
     return int(np.random.SeedSequence([seed, worker]).generate_state(1)[0])
 
 

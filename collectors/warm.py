@@ -4,8 +4,7 @@ A spawned worker is a fresh interpreter that imports torch, tensordict, torchrl,
 MuJoCo before it steps an env: seconds of CPU each, paid again at every restart. With
 ``multiprocessing``'s fork server the imports are paid once, by one server process, and every
 worker is a ``fork()`` of it. TorchRL's collectors take the start method that is set globally
-(``torchrl._utils._get_default_mp_start_method``), so the collector is built inside
-``start_method``.
+(``torchrl._utils._get_default_mp_start_method``), so a run runs inside ``start_method``.
 
 Why a fork of the server is safe: the server is itself a fresh interpreter, started by ``exec``
 from the learner, not a fork of it. It inherits none of the learner's threads, CUDA state or
@@ -51,6 +50,8 @@ PRELOAD = [
 ]
 
 START_METHODS = ("forkserver", "spawn")
+#: What the command line of a spawned worker, and of the fork server and every worker it forked, holds.
+SPAWNED, SERVER = "multiprocessing.spawn import spawn_main", "multiprocessing.forkserver import main"
 
 
 def warm_up(start: str) -> int:
@@ -88,11 +89,42 @@ def wait_ready(start: str) -> None:
 
 @contextlib.contextmanager
 def start_method(start: str):
-    """The global start method set to ``start`` while TorchRL builds a collector, then set back:
-    a user's own ``multiprocessing`` is left as it found it."""
+    """The global start method set to ``start`` for a run (TorchRL starts its workers with it,
+    and multiprocessing refuses a lock made in another context), then set back: a user's own
+    ``multiprocessing`` is left as it found it."""
     previous = multiprocessing.get_start_method(allow_none=True)
     multiprocessing.set_start_method(start, force=True)
     try:
         yield
     finally:
         multiprocessing.set_start_method(previous, force=True)
+
+
+def is_worker(command: str, parent_command: str) -> bool:
+    """Whether a process of command line ``command``, child of one of ``parent_command``, is a
+    worker: spawned, or forked by the fork server (whose command line it carries, under the
+    server's own)."""
+    return SPAWNED in command or (SERVER in command and SERVER in parent_command)
+
+
+def worker_pids(learner: int) -> list[int]:
+    """The pids of the workers under process ``learner``, read from ``/proc`` (the fork server
+    and multiprocessing's resource tracker are not workers)."""
+    parents, commands = {}, {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat") as stat:
+                parents[int(entry.name)] = int(stat.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry.name}/cmdline", "rb") as cmdline:
+                commands[int(entry.name)] = cmdline.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError, IndexError):  # gone since the listing
+            continue
+    under, found = [learner], []
+    while under:
+        pid = under.pop()
+        children = [child for child, parent in parents.items() if parent == pid]
+        under += children
+        found += [child for child in children if is_worker(commands.get(child, ""), commands.get(pid, ""))]
+    return found

@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import statistics
 import tempfile
 import time
@@ -48,7 +49,7 @@ from torchrl.objectives import SoftUpdate
 
 from collectors.envs import EnvError, inspect_env
 from collectors.exploration import VERSION_KEY
-from collectors.warm import START_METHODS
+from collectors.warm import START_METHODS, start_method, worker_pids
 from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
 from pipeline.arguments import Parser, positive_int
 from pipeline.algos import ALGORITHMS, BENCHMARKED
@@ -355,12 +356,12 @@ def bench_collection(
     policy = make_worker_policy(cfg, info, make_learner(cfg, make_loss(cfg, info)))
     fpb = frames_per_batch or 200 * envs_per_worker
     before = simulate(env_id, seconds / 3)
-    with tempfile.TemporaryDirectory() as tmp:
+    shape = CollectionShape(workers, envs_per_worker, fpb, sync, init_random_frames=0, seed=0)
+    with tempfile.TemporaryDirectory() as tmp, start_method(shape.start_method):
         tmp = Path(tmp)
         replay_buffer = make_replay_buffer(1_000_000, 256, tmp / "buffer")
         (tmp / "faults").mkdir()
         gate = InsertGate(tmp / "gate", fpb, limit=2**62)
-        shape = CollectionShape(workers, envs_per_worker, fpb, sync, init_random_frames=0, seed=0)
         collector = make_collector(env_id, policy, replay_buffer, shape, fault_dir=tmp / "faults", pre_collect_hook=gate)
         try:
             batches = iter(collector)
@@ -560,9 +561,9 @@ def bench_startup(env_id: str, workers: int, start: str) -> dict:
         try:
             while claimed_frames(run_dir / "insert_gate") <= workers * batch * 2 and proc.poll() is None:
                 time.sleep(0.01)
-            victims = _workers_of(proc.pid)
+            victims = worker_pids(proc.pid)
             if victims:
-                victims[0].kill()
+                os.kill(victims[0], signal.SIGKILL)
             proc.wait(timeout=600)
             exited = time.time()
         finally:
@@ -587,7 +588,7 @@ def bench_ready(env_id: str, workers: int, start: str) -> dict:
     from collectors.factory import make_collector, shutdown_collector
     from collectors.replay import make_replay_buffer
     from collectors.supervisor import started
-    from collectors.warm import start_method, wait_ready, warm_up
+    from collectors.warm import wait_ready, warm_up
     from pipeline.builder import make_learner, make_loss, make_worker_policy
     from pipeline.config import compose
 
@@ -609,22 +610,6 @@ def bench_ready(env_id: str, workers: int, start: str) -> dict:
         shutdown_collector(collector)
     settle()
     return {"env": env_id, "workers": workers, "start_method": start, "ready_s": ready, "first_batch_s": first}
-
-
-def _workers_of(pid: int) -> list:
-    """The worker processes under learner ``pid``: spawned, or forked by its fork server (not the
-    server itself, nor the resource tracker)."""
-    import psutil
-
-    def line(p):
-        try:
-            return " ".join(p.cmdline())
-        except psutil.Error:
-            return ""
-
-    server = "multiprocessing.forkserver"
-    return [p for p in psutil.Process(pid).children(recursive=True)
-            if "spawn_main" in line(p) or (server in line(p) and server in line(p.parent()))]
 
 
 def bench_compile(env_id: str, updates: int = 500) -> dict:

@@ -190,7 +190,8 @@ def _forks_workers(argv: list[str]) -> bool:
     """Whether ``offpolicy train ARGV`` will fork its workers (the default start method, the
     process backend), read from the command line before it is parsed (and checked) in full."""
     settings = dict(a.partition("=")[::2] for a in argv[1:] if "=" in a)
-    return (argv[:1] == ["train"] and not {"-h", "--help"} & set(argv) and settings.get("collector.start_method", START_METHODS[0]) == START_METHODS[0]
+    return (argv[:1] == ["train"] and not {"-h", "--help"} & set(argv)
+            and settings.get("collector.start_method", START_METHODS[0]) == START_METHODS[0]
             and settings.get("collector.backend", "process") == "process")
 
 

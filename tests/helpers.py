@@ -12,6 +12,7 @@ from pathlib import Path
 import psutil
 
 from collectors.rate_limiter import claimed_frames as gate_claims
+from collectors.warm import SERVER, is_worker
 from pipeline.config import compose
 from pipeline.training import train
 
@@ -45,9 +46,8 @@ def _helper(p: psutil.Process, line: str) -> bool:
     carry its command line too, under it)."""
     if "multiprocessing.resource_tracker" in line:
         return True
-    server = "multiprocessing.forkserver"
     try:
-        return server in line and server not in command_line(p.parent())
+        return SERVER in line and not is_worker(line, command_line(p.parent()))
     except (psutil.NoSuchProcess, AttributeError):  # no parent left
         return False
 

@@ -27,6 +27,7 @@ from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGua
 from helpers import (children, claimed_frames, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of, summary_of,
                      wait_for_claims, workers_of)
 from collectors.replay import OwnedLock, WriteLockLost, make_replay_buffer
+from collectors.warm import worker_pids
 from pipeline.checkpoint import Checkpointer, load_state, restore_buffer, verified
 
 #: Faults, not learning, are under test: a quarter of the updates, weights pushed every 25.
@@ -379,12 +380,6 @@ def test_signal_stops_within_10s_with_checkpoint_and_nothing_left(tmp_path, sig,
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _worker(line: str) -> bool:
-    """A worker's command line: spawned, or forked from the fork server (not the learner's
-    transient fork that is about to exec a helper)."""
-    return "spawn_main" in line or "multiprocessing.forkserver" in line
-
-
 @pytest.mark.parametrize(
     "signals, when, code",
     [((signal.SIGTERM,), "start-up", 143),  # the workers are still being spawned
@@ -398,7 +393,7 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
     try:
         if when == "start-up":  # the collector's workers exist, none has reported ready
             deadline = time.monotonic() + 60
-            while not any(_worker(command_line(p)) for p in workers_of(proc)) and time.monotonic() < deadline:
+            while not worker_pids(proc.pid) and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.3)
         else:

@@ -30,7 +30,7 @@ def test_the_fork_server_is_a_fresh_interpreter_holding_no_thread_once_its_impor
     assert warm_up("forkserver") == pid, "one server serves every collector of the process"
 
 
-def test_the_start_method_is_set_for_the_collector_only():
+def test_the_start_method_is_set_back_after_the_run():
     import multiprocessing
 
     before = multiprocessing.get_start_method(allow_none=True)
