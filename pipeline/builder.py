@@ -10,49 +10,24 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule
 
 from collectors.envs import EnvInfo
-from collectors.exploration import exploration_policy
 from collectors.guard import described
-from losses import (
-    make_deterministic_actor,
-    make_qvalue,
-    make_tanh_normal_actor,
-    make_value,
-)
+from losses import make_value
 from pipeline.algos import ALGORITHMS
 from pipeline.config import ConfigError, TrainConfig, load_loss_class
 from pipeline.learner import Learner, build_loss
 
 
 def make_loss(cfg: TrainConfig, info: EnvInfo) -> LossModule:
-    """Networks sized from the env; ``cfg.loss`` swaps in a custom LossModule class."""
+    """The algorithm's networks, sized from the env, and its loss; ``cfg.loss`` swaps in a custom
+    LossModule class over the same networks."""
     a = cfg.algo
     algorithm = ALGORITHMS[a.name]
-    stochastic = algorithm.stochastic
-    net = {"width": a.width, "depth": a.depth}
-    act_dim = info.action_spec.shape[-1]
-    if stochastic:
-        actor = make_tanh_normal_actor(info.obs_dim, info.action_spec, **net)
-    else:
-        actor = make_deterministic_actor(info.obs_dim, info.action_spec, **net)
-    qvalue = make_qvalue(info.obs_dim, act_dim, **net)
+    actor, qvalue, value = algorithm.networks(a, info)
     cls = load_loss_class(cfg.loss) if cfg.loss else algorithm.loss_class()
-    value = make_value(info.obs_dim, **net) if algorithm.value_network or _needs_value(cls) else None
-    kwargs = {"gamma": a.gamma, "action_spec": info.action_spec, "loss_function": a.loss_function}
+    if value is None and _needs_value(cls):
+        value = make_value(info.obs_dim, a.width, a.depth)
+    kwargs = {"action_spec": info.action_spec, **algorithm.loss_kwargs(a)}
     kwargs.update(algorithm.paper_settings if not cfg.loss else {})
-    if stochastic:
-        kwargs.update(
-            num_qvalue_nets=a.num_qvalue_nets,
-            alpha_init=a.alpha_init,
-            fixed_alpha=a.fixed_alpha,
-            target_entropy="auto" if a.target_entropy is None else a.target_entropy,
-        )
-    elif a.name == "td3":
-        kwargs.update(
-            num_qvalue_nets=a.num_qvalue_nets,
-            policy_delay=a.policy_delay,
-            policy_noise=a.policy_noise,
-            noise_clip=a.noise_clip,
-        )
     if cfg.loss:
         params = inspect.signature(cls.__init__).parameters
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
@@ -92,9 +67,6 @@ def make_learner(cfg: TrainConfig, loss: LossModule) -> Learner:
 
 def make_worker_policy(cfg: TrainConfig, info: EnvInfo, learner: Learner) -> TensorDictModuleBase:
     """The exploration policy the workers run: a CPU copy of the actor, never the live one."""
-    stochastic = ALGORITHMS[cfg.algo.name].stochastic
     actor = copy.deepcopy(learner.loss.actor_network)
-    template = exploration_policy(
-        actor, info.action_spec, stochastic, cfg.algo.exploration_noise, cfg.algo.ou_noise
-    )
-    return learner.worker_policy(template)
+    template = ALGORITHMS[cfg.algo.name].exploration(actor, info.action_spec, cfg.algo)
+    return template.cpu()  # the actor is a copy already: its weights, not the live ones

@@ -24,7 +24,7 @@ def _train_help() -> str:
     from pipeline.config import dotlist, field_docs, presets
 
     rows = [f"  {name:<28} {doc} (default: {default!r})" for name, default, doc in field_docs()]
-    groups = [f"  algo={name:<23} {' '.join(f'algo.{k}={v!r}' for k, v in a.config.items()) or 'the defaults below'}"
+    groups = [f"  algo={name:<23} {' '.join(f'algo.{k}={v!r}' for k, v in a.defaults.items()) or 'the defaults below'}"
               for name, a in ALGORITHMS.items()]
     chosen = [f"  algo={algo} env={env}: {dotlist(settings)}" for algo, env, settings in presets()]
     return ("usage: offpolicy train [key=value ...]\n\nGroups (each algo option's own values):\n" + "\n".join(groups)

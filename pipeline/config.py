@@ -1,32 +1,32 @@
 """The run's configuration: a typed schema, composed by Hydra, one-line errors.
 
 The defaults live in one place, the dataclasses below: every field carries its value and its
-documentation (the ``doc`` metadata, which ``offpolicy train --help`` prints). Hydra's
-ConfigStore holds them as the groups' options, one ``algo`` option an entry of
-``pipeline.algos.ALGORITHMS`` (its own values over ``AlgoConfig``'s); ``configs/config.yaml``
-only chooses the options, and a YAML file under ``configs/<group>/`` adds one. Then come the
-``key=value`` overrides of the command line.
+documentation (the ``doc`` metadata, which ``offpolicy train --help`` prints). Each algorithm
+has its own ``algo.*`` dataclass (``pipeline.algos``), so that a field it does not read is
+refused. Hydra's ConfigStore holds them as the groups' options, one ``algo`` option a registered
+algorithm; ``configs/config.yaml`` only chooses the options, and a YAML file under
+``configs/<group>/`` adds one. Then come the ``key=value`` overrides of the command line.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import importlib
 import importlib.util
 import sysconfig
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import yaml
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from collectors.errors import ConfigError
 from collectors.guard import NON_FINITE_MODES
 from collectors.warm import START_METHODS
-from pipeline.algos import ALGORITHMS, ALGOS
+from pipeline.algos import ALGORITHMS, AlgoConfig, readers
+from pipeline.fields import doc
 from pipeline.machine import CORES_PER_WORKER, ENVS_PER_WORKER, choose_defaults
 
 #: configs/ beside the packages in a source checkout; pipeline/configs/ in an installed wheel.
@@ -35,35 +35,7 @@ CONFIG_DIR = next(
 )
 #: Where offpolicy's own packages are (a checkout, or site-packages).
 OWN_PACKAGES = Path(__file__).resolve().parent.parent
-LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 BACKENDS = ("process", "ray")
-
-
-def doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING):
-    if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata={"doc": text})
-    return field(default=default, metadata={"doc": text})
-
-
-@dataclass
-class AlgoConfig:
-    name: str = doc("loss family: sac, td3, ddpg or sac_v1", "sac")
-    lr: float = doc("Adam learning rate, shared by actor, critics and alpha", 3e-4)
-    gamma: float = doc("discount factor γ", 0.99)
-    tau: float = doc("soft target update coefficient τ", 0.005)
-    batch_size: int = doc("transitions per update B", 256)
-    width: int = doc("hidden units per layer", 256)
-    depth: int = doc("hidden layers", 2)
-    loss_function: str = doc("the critics' regression: l2 (the papers' squared error), smooth_l1 or l1", "l2")
-    num_qvalue_nets: int = doc("critics in the ensemble (twin Q = 2; DDPG uses 1)", 2)
-    alpha_init: float = doc("initial temperature α (SAC)", 1.0)
-    fixed_alpha: bool = doc("keep α fixed instead of learning it (SAC)", False)
-    target_entropy: Optional[float] = doc("SAC target entropy H₀; null means −dim(A)", None)
-    policy_delay: int = doc("critic updates per actor update (TD3)", 2)
-    policy_noise: float = doc("target policy smoothing noise σ, in half-ranges (TD3)", 0.2)
-    noise_clip: float = doc("clip of the smoothing noise (TD3)", 0.5)
-    exploration_noise: float = doc("Gaussian exploration σ, in half-ranges (TD3/DDPG)", 0.1)
-    ou_noise: bool = doc("Ornstein-Uhlenbeck exploration noise instead of Gaussian (DDPG)", False)
 
 
 @dataclass
@@ -128,7 +100,9 @@ class LoggerConfig:
 
 @dataclass
 class TrainConfig:
-    algo: AlgoConfig = doc(f"algorithm hyperparameters (group algo: {', '.join(ALGOS)})", factory=AlgoConfig)
+    # Typed by compose() as the chosen algorithm's own dataclass (an AlgoConfig): a YAML option
+    # under configs/algo/ may hold any of its fields.
+    algo: Any = doc("algorithm hyperparameters (group algo: offpolicy train --help lists the algorithms)", factory=dict)
     collector: CollectorConfig = doc("data collection (group collector)", factory=CollectorConfig)
     replay: ReplayConfig = doc("replay buffer (group replay)", factory=ReplayConfig)
     logger: LoggerConfig = doc("logging (group logger)", factory=LoggerConfig)
@@ -167,7 +141,6 @@ class TrainConfig:
 
 
 _GROUPS = {
-    "algo": AlgoConfig,
     "collector": CollectorConfig,
     "replay": ReplayConfig,
     "logger": LoggerConfig,
@@ -176,29 +149,47 @@ _GROUPS = {
 
 
 def field_docs(cls: type = TrainConfig, prefix: str = "") -> list[tuple[str, Any, str]]:
-    """(dotted name, default, doc) of every leaf field, for ``--help``."""
+    """(dotted name, default, doc) of every leaf field, for ``--help``; an ``algo.*`` field that
+    not every algorithm has names those that have it."""
     rows = []
     for f in dataclasses.fields(cls):
-        if cls is TrainConfig and f.name in _GROUPS:
+        if cls is TrainConfig and f.name == "algo":
+            rows += _algo_field_docs()
+        elif cls is TrainConfig and f.name in _GROUPS:
             rows += field_docs(_GROUPS[f.name], f"{f.name}.")
         else:
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            rows.append((prefix + f.name, default, f.metadata["doc"]))
+            rows.append((prefix + f.name, _default(f), f.metadata["doc"]))
     return rows
 
 
-@functools.cache
+def _default(f: dataclasses.Field) -> Any:
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+
+
+def _algo_field_docs() -> list[tuple[str, Any, str]]:
+    shared = [f.name for f in dataclasses.fields(AlgoConfig)]
+    rows = [(f"algo.{f.name}", _default(f), f.metadata["doc"]) for f in dataclasses.fields(AlgoConfig)]
+    seen = set(shared)
+    for algorithm in ALGORITHMS.values():
+        for f in dataclasses.fields(algorithm.config):
+            if f.name not in seen:
+                seen.add(f.name)
+                rows.append((f"algo.{f.name}", _default(f), f"{f.metadata['doc']} (algo={', '.join(readers(f.name))})"))
+    return rows
+
+
 def _store() -> None:
-    """The dataclasses' defaults as Hydra's config nodes: the schema and each group's options."""
+    """The dataclasses' defaults as Hydra's config nodes: the schema and each group's options,
+    one ``algo`` option a registered algorithm (stored at each compose: one may be registered
+    between two)."""
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance()
     store.store(name="schema", node=TrainConfig)
     for name, algorithm in ALGORITHMS.items():
-        store.store(group="algo", name=name, node=AlgoConfig(name=name, **algorithm.config))
+        store.store(group="algo", name=name, node=algorithm.node())
     for group, cls in _GROUPS.items():
-        if group != "algo":
-            store.store(group=group, name="default", node=cls)
+        store.store(group=group, name="default", node=cls)
 
 
 def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
@@ -212,13 +203,18 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     _store()
     schema = OmegaConf.structured(TrainConfig)
     chosen = [AlgoConfig.name, *(o.partition("=")[2] for o in overrides if o.partition("=")[0] == "algo")][-1]
-    if base is None and chosen in ALGOS:  # before Hydra, whose message names no algo
+    if base is None and chosen in ALGORITHMS:  # before Hydra, whose message names no algo
         _check_read(chosen, overrides)
     try:
         if base is None:
+            # The algo.* values go over the chosen algorithm's typed node, after Hydra: an
+            # option from configs/algo/ reaches Hydra untyped, holding only the fields it sets.
+            fields = [o for o in overrides if o.lstrip("+").startswith("algo.")]
             with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-                cfg = hydra_compose("config", overrides=overrides)
+                cfg = hydra_compose("config", overrides=[o for o in overrides if o not in fields])
             cfg = OmegaConf.merge(schema, cfg)
+            cfg.algo = _typed_algo(cfg.algo)
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([o.lstrip("+") for o in fields]))
             cfg, preset_choice = _with_preset(cfg, overrides)
         else:
             try:
@@ -226,6 +222,8 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             except (OSError, yaml.YAMLError) as err:
                 raise ConfigError(f"resume: {str(base)!r} does not read ({type(err).__name__})") from None
             saved = OmegaConf.merge(schema, loaded)
+            saved.algo = _typed_algo(saved.algo, saved=True)
+            _check_read(saved.algo.name, overrides)
             _check_saved_imports(saved, base, overrides)
             cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist(_plain(overrides)))
             _check_buffer_settings_kept(saved, cfg)
@@ -240,9 +238,29 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
     except OmegaConfBaseException as err:
         raise ConfigError(_omegaconf_message(err)) from None
     validate(config)
-    if base is not None:  # a resumed run's algo is the saved one
-        _check_read(config.algo.name, overrides)
     return config
+
+
+def _typed_algo(node, saved: bool = False):
+    """The ``algo`` node as its algorithm's own dataclass, its defaults under the given values.
+    A field it lacks is refused, except in a saved config, where a field of another algorithm
+    (written by a version whose configs held every algorithm's fields) was never read: dropped."""
+    values = OmegaConf.to_container(node) if isinstance(node, DictConfig) else {}
+    name = values.get("name", AlgoConfig.name)
+    if name not in ALGORITHMS:
+        raise ConfigError(f"algo.name: {name!r} is not one of {', '.join(ALGORITHMS)}")
+    algorithm = ALGORITHMS[name]
+    given = OmegaConf.get_type(node)
+    if dataclasses.is_dataclass(given) and given is not algorithm.config:
+        option = next((a for a, spec in ALGORITHMS.items() if spec.config is given), given.__name__)
+        raise ConfigError(f"algo.name: {name!r} over the fields of algo={option}; choose the algorithm with algo={name}")
+    own = {f.name for f in dataclasses.fields(algorithm.config)}
+    for key in values.keys() - own:
+        if not (saved and readers(key)):
+            read_by = readers(key)
+            raise ConfigError(f"algo.{key}: algo={name} does not read it"
+                              + (f" (read by algo={', '.join(read_by)})" if read_by else ""))
+    return OmegaConf.merge(OmegaConf.structured(algorithm.node()), {k: v for k, v in values.items() if k in own})
 
 
 PRESETS = CONFIG_DIR / "presets"
@@ -289,13 +307,14 @@ def presets() -> list[tuple[str, str, dict]]:
 
 
 def _check_read(algo: str, overrides: list[str]) -> None:
-    """An override of an ``algo.*`` field this algo does not read would be dropped silently."""
+    """An override of another algorithm's ``algo.*`` field, refused by this one's schema, is
+    said with the algorithms that read it (Hydra's own message names neither)."""
+    own = {f.name for f in dataclasses.fields(ALGORITHMS[algo].config)}
     for o in overrides:
         key = o.partition("=")[0].lstrip("+~")
         name = key.removeprefix("algo.")
-        if name != key and name not in ALGORITHMS[algo].reads and name in AlgoConfig.__dataclass_fields__:
-            readers = ", ".join(a for a in ALGOS if name in ALGORITHMS[a].reads)
-            raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={readers})")
+        if name != key and name not in own and readers(name):
+            raise ConfigError(f"{key}: algo={algo} does not read it (read by algo={', '.join(readers(name))})")
 
 
 def _module_of(key: str, value: str) -> str:
@@ -366,7 +385,7 @@ def _omegaconf_message(err: OmegaConfBaseException) -> str:
 def _hydra_message(err: Exception) -> str:
     text = str(err).splitlines()[0]
     if "Could not find 'algo/" in text or "In 'config': Could not find" in text:
-        return f"algo: unknown value; accepted: {', '.join(ALGOS)}"
+        return f"algo: unknown value; accepted: {', '.join(ALGORITHMS)}"
     if "Could not override" in text or "Key '" in text:
         return f"unknown config key: {text}"
     return text
@@ -383,15 +402,11 @@ def validate(c: TrainConfig) -> None:
 def _check_sizes(c: TrainConfig) -> None:
     """The algo is known; sizes, rates and periods are positive; some update runs."""
     a = c.algo
-    if a.name not in ALGOS:
-        raise ConfigError(f"algo.name: {a.name!r} is not one of {', '.join(ALGOS)}")
+    if a.name not in ALGORITHMS:
+        raise ConfigError(f"algo.name: {a.name!r} is not one of {', '.join(ALGORITHMS)}")
+    a.validate()
     positive = {
         "total_frames": c.total_frames,
-        "algo.batch_size": a.batch_size,
-        "algo.width": a.width,
-        "algo.depth": a.depth,
-        "algo.num_qvalue_nets": a.num_qvalue_nets,
-        "algo.policy_delay": a.policy_delay,
         "collector.workers": c.collector.workers,
         "collector.envs_per_worker": c.collector.envs_per_worker,
         "collector.frames_per_batch": c.collector.frames_per_batch,
@@ -402,8 +417,6 @@ def _check_sizes(c: TrainConfig) -> None:
         "eval_episodes": c.eval_episodes,
         "checkpoint_every": c.checkpoint_every,
         "logger.log_every": c.logger.log_every,
-        "algo.lr": a.lr,
-        "algo.alpha_init": a.alpha_init,
         "utd_ratio": c.utd_ratio,
         "collector.timeout_s": c.collector.timeout_s,
         "collector.batch_timeout_s": c.collector.batch_timeout_s,
@@ -412,8 +425,6 @@ def _check_sizes(c: TrainConfig) -> None:
     for name, value in positive.items():
         if not 0 < value < float("inf"):
             raise ConfigError(f"{name}: must be > 0 and finite, got {value}")
-    if not 0 <= a.exploration_noise < float("inf"):
-        raise ConfigError(f"algo.exploration_noise: must be >= 0 and finite, got {a.exploration_noise}")
     learning_starts = max(c.init_random_frames, a.batch_size)
     if learning_starts >= c.total_frames:
         raise ConfigError(
@@ -423,8 +434,7 @@ def _check_sizes(c: TrainConfig) -> None:
 
 
 def _check_learner(c: TrainConfig) -> None:
-    """The learner's settings: loss arguments, compilation, threads, the algo's coefficients."""
-    a = c.algo
+    """The learner's settings: loss arguments, compilation, threads."""
     if c.loss_kwargs and not c.loss:
         raise ConfigError("loss_kwargs: set without loss=, whose constructor they are for")
     if c.cuda_graphs and not c.compile:
@@ -433,12 +443,6 @@ def _check_learner(c: TrainConfig) -> None:
         raise ConfigError(f"cuda_graphs: needs the learner on a CUDA device, and device={c.device!r} is the CPU here")
     if c.threads < 0:
         raise ConfigError(f"threads: must be >= 0, got {c.threads}")
-    if a.loss_function not in LOSS_FUNCTIONS:
-        raise ConfigError(f"algo.loss_function: {a.loss_function!r}; accepted: {', '.join(LOSS_FUNCTIONS)}")
-    if not 0 <= a.gamma <= 1:
-        raise ConfigError(f"algo.gamma: must be in [0, 1], got {a.gamma}")
-    if not 0 < a.tau <= 1:
-        raise ConfigError(f"algo.tau: must be in (0, 1], got {a.tau}")
 
 
 def _check_collection(c: TrainConfig) -> None:

@@ -24,6 +24,7 @@ import torch
 
 from collectors.envs import make_env
 from losses import DeterministicPolicy
+from pipeline.algos import ALGORITHMS
 from pipeline.checkpoint import read_leaf
 from pipeline.policy import Policy, RunError, TrainedRun, load_run
 
@@ -152,7 +153,7 @@ def _sidecar(run: TrainedRun, policy: Policy, format: str, out: Path, tmp: Path,
         "sha256": _sha256(tmp),
         "env": run.cfg.env,
         "algo": run.cfg.algo.name,
-        "policy": "deterministic: tanh of the mean" if run.cfg.algo.name.startswith("sac") else "deterministic: mu(s)",
+        "policy": ALGORITHMS[run.cfg.algo.name].policy,
         "input": {"name": "observation", "dtype": "float32", "shape": ["batch", *policy.observation_shape]},
         "output": {"name": "action", "dtype": "float32", "shape": ["batch", *policy.action_shape],
                    "low": policy.action_low.tolist(), "high": policy.action_high.tolist()},

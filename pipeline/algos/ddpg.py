@@ -1,0 +1,25 @@
+"""DDPG (Lillicrap et al. 2015): one critic, an actor step every update, target networks for both."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.algos.base import register
+from pipeline.algos.deterministic import Deterministic, NoiseConfig
+from pipeline.fields import doc
+
+
+@dataclass
+class DDPGConfig(NoiseConfig):
+    name: str = doc("the algorithm (the algo group's option that chose it)", "ddpg")
+
+
+class DDPG(Deterministic):
+    name = "ddpg"
+    config = DDPGConfig
+    loss = "losses:DDPGLoss"
+    # a target actor, as the paper has (TorchRL's DDPGLoss bootstraps from the online one)
+    paper_settings = {"delay_actor": True}
+
+
+register(DDPG())
