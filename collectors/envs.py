@@ -140,8 +140,8 @@ class ReturnGymWrapper(GymWrapper):
     "episode_reward" carries each env's running return, so the learner reads training returns
     off the buffer. Both are done inside one ``_step``: as transforms, the ``TransformedEnv``
     around the env cloned and completed the step's TensorDict once more, a tenth of a worker's
-    rollout at 16 envs (``docs/performance.md``). The step reads the outputs of a flat Box
-    env directly (``inspect_env`` accepts no other); with an info reader or a frame skip it
+    rollout at 16 envs (``docs/results/collection-wrapper-2026-12-18.md``). The step reads the
+    outputs of a flat Box env directly (``inspect_env`` accepts no other); with an info reader or a frame skip it
     takes TorchRL's own step. The running return is the env's state, as the gymnasium env's
     is: a step continues the env's latest episode, whatever "episode_reward" its input holds.
     """
@@ -198,9 +198,9 @@ def share_mujoco_model(envs: list[gym.Env]) -> int:
     ``MjData``; returns how many now share it.
 
     One model, many data is how MuJoCo runs simulations side by side. ``gym.make`` loads a model
-    per env, and many of them stepped in turn miss the caches (``docs/design.md`` has the
-    figures). Only a model equal byte for byte to
-    the first is replaced, so envs built differently keep theirs; an env that changes its model
+    per env, and many of them stepped in turn miss the caches
+    (``docs/results/component-costs-2026-12-13-to-15.md`` has the figures). Only a model equal
+    byte for byte to the first is replaced, so envs built differently keep theirs; an env that changes its model
     while it runs (domain randomization) needs ``collector.share_model=false``.
     """
     first = envs[0].unwrapped

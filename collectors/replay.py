@@ -81,7 +81,8 @@ class FrameReplayBuffer(ReplayBuffer):
 
     A single-process TorchRL ``Collector`` given this buffer hands its rollout over as a lazy
     stack of per-step TensorDicts, whose flattening unbinds it into one TensorDict per frame; it
-    is stacked densely first, one stack per key (``docs/design.md`` has the figures).
+    is stacked densely first, one stack per key
+    (``docs/results/component-costs-2026-12-13-to-15.md`` has the figures).
     The multiprocess workers already stack densely.
 
     Transitions with a non-finite observation, action or reward never enter: they are dropped
@@ -166,8 +167,9 @@ class PlainViewMemmapStorage(LazyMemmapStorage):
     parses its file path, for every key and twice a read (slice to the length, then index);
     the views skip it. A sampler's index (one 1-D tensor) is gathered key by key with
     ``index_select`` into a TensorDict built without TensorDict's checks, faster than TensorDict
-    indexing of the views (``docs/design.md`` has the figures). The views are rebuilt when the storage is replaced (its
-    first write) and never pickled to the workers.
+    indexing of the views (``docs/results/component-costs-2026-12-13-to-15.md`` has the
+    figures). The views are rebuilt when the storage is replaced (its first write) and never
+    pickled to the workers.
     """
 
     _views: tuple[TensorDictBase, TensorDictBase, tuple] | None = None  # (the storage, its views, their tree)
@@ -253,8 +255,9 @@ class BatchesAhead:
     batches of one sample differ from batches drawn in turn only in missing the frames written
     in the meantime: at UTD 1, as many frames as there are batches in the sample. The buffer's
     own ``batch_size`` sets how many rows one sample gathers: one gather for several batches
-    costs a fraction of a gather each (``docs/design.md``). On a GPU ``device``, the sample moves there whole, one copy per key for all
-    its batches rather than one per key and batch.
+    costs a fraction of a gather each (``docs/results/component-costs-2026-12-13-to-15.md``).
+    On a GPU ``device``, the sample moves there whole, one copy per key for all its batches
+    rather than one per key and batch.
     """
 
     def __init__(self, replay_buffer: ReplayBuffer, batch_size: int, device: torch.device | None = None):

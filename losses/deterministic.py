@@ -24,7 +24,7 @@ class DeterministicPath(FastPath):
     ``td_error`` is |Q(s, a) − y|, the largest over the critics: the priority of prioritized
     replay (Schaul et al. 2016) and what SACLoss writes. TorchRL's TD3Loss and DDPGLoss write its
     square, which at alpha 0.6 weighs |δ| by 1.2: prioritized DDPG on Pendulum-v1 fell to −740
-    with it against −167 with |δ| (``docs/learning.md``).
+    with it against −167 with |δ| (``docs/results/learning-nstep-prioritized-2026-12-18.md``).
     """
 
     def abs_td_error(self, batch: TensorDictBase, out: TensorDictBase | None = None) -> None:

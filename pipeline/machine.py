@@ -7,10 +7,10 @@ wake-up of a worker takes a core from one of the learner's threads at an OpenMP 
 worker stepping a vector env pays that once for all its envs. How many envs is a question of
 learning more than of speed: an env's episode spans as many updates as the worker has envs, and
 SAC on HalfCheetah-v5 at 100k frames learned best with few of them (4 envs 5188 ± 678 over five
-seeds, 16 envs 4845 ± 421, 64 envs 4177 ± 268 over three; docs/learning.md), while 4 envs ran
-within the machine's drift of 16 (docs/performance.md, "The default shape: 4 envs against
-16"). More workers help only where collection is the bottleneck, on machines with cores to
-spare.
+seeds, 16 envs 4845 ± 421, 64 envs 4177 ± 268 over three;
+docs/results/learning-envs-per-worker-2026-12-22.md), while 4 envs ran within the machine's
+drift of 16 (docs/results/default-shape-2026-12-22.md; docs/decisions.md, "4 envs a worker").
+More workers help only where collection is the bottleneck, on machines with cores to spare.
 
 Compilation pays from the updates it speeds up, and costs its time at the start (less when
 Inductor's cache on disk holds the same update from an earlier run): it is chosen on a CPU
@@ -32,7 +32,7 @@ ENVS_PER_WORKER = 4
 CORES_PER_WORKER = 8
 #: The CPU update's compilation on 2 cores, in seconds, with Inductor's cache cold and with the
 #: same update compiled before; and the seconds it then saves each update (SAC on
-#: HalfCheetah-v5, B=256, 256 × 256: docs/performance.md, "Compilation").
+#: HalfCheetah-v5, B=256, 256 × 256: docs/results/compile-cost-2026-12-24.md).
 COMPILE_S = {"cold": 11.4, "warm": 2.5}
 SAVED_S = 0.00105
 
