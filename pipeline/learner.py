@@ -1,23 +1,19 @@
-"""The learner: optimizes any loss of the plug-in contract and publishes versioned weights.
+"""The learner: optimizes any loss of the plug-in contract, ``update(batch)`` once per gradient step.
 
-Call order: ``update(batch)`` once per gradient step; ``publish()`` every N updates hands the
-actor's weights, tagged with the next version, to whoever ships them to the workers.
+It knows nothing of the workers: what they act with is ``collectors.publication``'s, a copy of
+the loss's ``actor_network_params`` that the learner updates in place.
 """
 
 from __future__ import annotations
 
-import copy
 import inspect
 import logging
 import threading
-import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule, SoftUpdate, ValueEstimators
 
-from collectors.exploration import VERSION_KEY, PolicyVersion
 from collectors.guard import described
 from pipeline.config import ConfigError
 
@@ -77,8 +73,7 @@ class Learner:
     by Adam. Targets move when the actor moved: every step for SAC, every ``policy_delay`` for TD3.
 
     Args:
-        loss: any TorchRL ``LossModule`` returning ``loss_*`` terms, ours or TorchRL's; its
-            ``actor_network`` is the policy the workers get.
+        loss: any TorchRL ``LossModule`` returning ``loss_*`` terms, ours or TorchRL's.
         lr: Adam's learning rate, for every parameter.
         tau: the soft target update's θ⁻ ← (1 − τ) θ⁻ + τ θ.
         device: where the loss and its batches live.
@@ -132,7 +127,6 @@ class Learner:
         self._compiled_ahead = False
         self._compile_failed: BaseException | None = None
         self.updates = 0
-        self.version = 0
         self._actor_term_seen = False
         self._checked_isolation = False
 
@@ -252,41 +246,18 @@ class Learner:
                     return
                 owner[id(p)] = term
 
-    def worker_policy(self, policy_template: TensorDictModuleBase) -> TensorDictModuleBase:
-        """A CPU copy of the exploration policy, loaded with the current actor weights."""
-        policy = copy.deepcopy(policy_template).cpu()
-        self.load_actor(policy.module[0])
-        return policy
-
-    def publish(self, policy: TensorDictModuleBase) -> TensorDict:
-        """Copy the actor's weights into ``policy`` (the learner's CPU copy), bump the version.
-
-        Returns the weights to push to the workers; they never see the live parameters.
-        """
-        self.version += 1
-        self.load_actor(policy.module[0])
-        for module in policy.modules():
-            if isinstance(module, PolicyVersion):
-                module.version.fill_(self.version)
-        return TensorDict.from_module(policy).data
-
-    def load_actor(self, actor: TensorDictModuleBase) -> None:
-        """Copy the trained actor's weights into ``actor`` (a CPU copy of the same network)."""
-        TensorDict.from_module(actor).data.update_(self.loss.actor_network_params.data.cpu())
-
     def state_dict(self) -> dict:
         return {
             "loss": self.loss.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "updates": self.updates,
-            "version": self.version,
             "actor_term_seen": self._actor_term_seen,
         }
 
     def load_state_dict(self, state: dict) -> None:
         if not (isinstance(state, dict) and isinstance(state.get("loss"), dict) and isinstance(state.get("optimizer"), dict)
                 and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state["loss"].items())
-                and all(type(state.get(k)) is int for k in ("updates", "version"))
+                and type(state.get("updates")) is int
                 and isinstance(state.get("actor_term_seen"), bool)):
             raise ConfigError("checkpoint: its learner state is not of the form offpolicy writes")
         # A buffer TorchRL's losses register at their first forward (REDQ's target entropy, a
@@ -303,7 +274,6 @@ class Learner:
         except (RuntimeError, ValueError) as err:  # same names, other shapes or parameter groups
             raise ConfigError(f"checkpoint: its learner state does not fit this {type(self.loss).__name__} ({described(err)})") from None
         self.updates = state["updates"]
-        self.version = state["version"]
         self._actor_term_seen = state["actor_term_seen"]
 
     def _check_fits(self, saved: dict) -> None:
@@ -349,9 +319,3 @@ def inductor_cache_dir() -> str:
     from torch._inductor.runtime.cache_dir_utils import cache_dir
 
     return cache_dir()
-
-
-def policy_lag(frames: TensorDictBase, version: int) -> float:
-    """How many publications behind the learner the policies that acted in ``frames`` were, on
-    average: for fresh frames, the workers' staleness; for a sampled batch, the data's age."""
-    return float(version - frames.get(VERSION_KEY).double().mean())

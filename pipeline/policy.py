@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from collectors.envs import EnvError, EnvInfo, inspect_env
+from collectors.publication import load_actor
 from pipeline.builder import make_learner, make_loss
 from pipeline.checkpoint import Checkpoint, CheckpointError, Checkpointer, UnsafeCheckpoint, verified
 from pipeline.config import ConfigError, TrainConfig, compose
@@ -44,7 +45,7 @@ class TrainedRun:
     def actor(self, device: str | torch.device = "cpu") -> TensorDictModuleBase:
         """A copy of the trained actor (a TorchRL module with its action spec), not the learner's own."""
         actor = copy.deepcopy(self.learner.loss.actor_network).cpu()
-        self.learner.load_actor(actor)
+        load_actor(actor, self.learner.loss.actor_network_params)
         return actor.to(device).eval()
 
 

@@ -1,4 +1,4 @@
-"""The training loop: collectors insert, the rate limiter admits updates, the learner publishes.
+"""The training loop: collectors insert, the rate limiter admits updates, the weights go out.
 
 ``TrainingRun.run()`` is the loop, in named steps:
 
@@ -37,6 +37,7 @@ from tqdm import tqdm
 
 from collectors.envs import CollectionShape, EnvInfo, Render, inspect_env, make_env
 from collectors.factory import most_workers, startup_estimate_s
+from collectors.publication import WeightPublisher, policy_lag
 from collectors.rate_limiter import RateLimiter
 from collectors.replay import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since
 from collectors.supervisor import WorkerFailure
@@ -46,7 +47,7 @@ from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
 from pipeline.evaluation import EVAL_SEED, evaluate
-from pipeline.learner import check_writes_priority, inductor_cache_dir, policy_lag
+from pipeline.learner import check_writes_priority, inductor_cache_dir
 from pipeline.machine import compiled_marker, cores as machine_cores
 from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
@@ -154,7 +155,7 @@ class TrainingRun:
         _seed(cfg.seed)
         self.cfg, self.info, self.run_dir = cfg, info, run_dir
         self.learner = make_learner(cfg, make_loss(cfg, info))
-        self.policy = make_worker_policy(cfg, info, self.learner)
+        self.publisher = WeightPublisher(self.learner.loss.actor_network_params, make_worker_policy(cfg, info, self.learner))
         replay = cfg.replay
         self.replay_buffer = make_replay_buffer(
             replay.capacity, cfg.algo.batch_size * replay.sample_ahead, run_dir / "buffer",
@@ -167,7 +168,7 @@ class TrainingRun:
         self.checkpointer = Checkpointer(run_dir / "checkpoints")
         self.progress, self.lost_on_resume = Progress(), 0
         if resumed is not None:
-            self.progress = _restore(resumed, self.learner, self.replay_buffer, self.policy)
+            self.progress = _restore(resumed, self.learner, self.replay_buffer, self.publisher)
             if self.progress.frames >= cfg.total_frames:
                 log.warning("the run is at %d frames, total_frames=%d: nothing left to collect (raise total_frames "
                             "to train on)", self.progress.frames, cfg.total_frames)
@@ -180,7 +181,7 @@ class TrainingRun:
             workers=cfg.collector.workers, frames_per_batch=cfg.collector.frames_per_batch,
             frames=self.progress.frames, updates=self.learner.updates,
         )
-        self.eval_policy = copy.deepcopy(self.policy)
+        self.eval_policy = copy.deepcopy(self.publisher.policy)  # loaded at each evaluation, never pushed
         self.eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg))
         self.logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
         self.fault_dir = run_dir / "faults"
@@ -253,7 +254,7 @@ class TrainingRun:
             n_step=cfg.replay.n_step, gamma=cfg.algo.gamma, start_method=cfg.collector.start_method,
         )
         workers = start_workers(
-            cfg.collector.backend, cfg.env, self.policy, self.replay_buffer, self.limiter.gate, shape,
+            cfg.collector.backend, cfg.env, self.publisher.policy, self.replay_buffer, self.limiter.gate, shape,
             fault_dir=self.fault_dir, timeout=cfg.collector.timeout_s, batch_timeout=cfg.collector.batch_timeout_s,
             finished=self._release_when_all_in, cpus_per_worker=cfg.ray.cpus_per_worker,
         )
@@ -277,7 +278,7 @@ class TrainingRun:
         fresh, self.written = self.workers.on_buffer(partial(written_since, self.replay_buffer, self.written))
         if fresh is not None:
             self.stats.train_returns += episode_returns(fresh)
-            self.stats.lags.append(policy_lag(fresh, self.learner.version))
+            self.stats.lags.append(policy_lag(fresh, self.publisher.version))
         self.progress.frames += new_frames
 
     def _compile_ahead(self) -> None:
@@ -319,7 +320,7 @@ class TrainingRun:
                 self._update(self.batch, self.workers.on_buffer)
                 if learner.updates % self.cfg.publish_every == 0:
                     pushed = time.perf_counter()
-                    self.workers.push(learner.publish(self.policy))
+                    self.workers.push(self.publisher.publish())
                     self.stats.push_ms.append(1000 * (time.perf_counter() - pushed))
             self.workers.check()
         self.progress.updates = learner.updates
@@ -341,7 +342,7 @@ class TrainingRun:
         if stats.meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
             progress.last_log_frames = progress.frames
             lag = {"policy_lag": stats.lags[-1] if stats.lags else 0.0,
-                   "sample_age": policy_lag(self.batch, learner.version)}
+                   "sample_age": policy_lag(self.batch, self.publisher.version)}
             _log_train(self.logger, progress.frames, stats.meter.pop_means(), rates, lag, len(self.replay_buffer))
             self.logger.log_scalar("train/worker_restarts", stats.restarts, step=progress.frames)
             if stats.train_returns:
@@ -376,11 +377,11 @@ class TrainingRun:
             why = "" if failure.fatal else f" (after {stats.restarts} restarts, collector.max_worker_restarts)"
             self.exit_code, self.error = 1, f"{failure}{why}"
             return False
-        self.learner.publish(self.policy)
+        self.publisher.publish()
         self._stop_for_restart()
         stats.restarts += 1
         log.warning("restarting the workers (%d of %d allowed) with policy version %d",
-                    stats.restarts, cfg.collector.max_worker_restarts, self.learner.version)
+                    stats.restarts, cfg.collector.max_worker_restarts, self.publisher.version)
         return True
 
     def _stop_for_restart(self) -> None:
@@ -396,7 +397,7 @@ class TrainingRun:
 
     def finish(self) -> dict:
         """The updates the last frames still owe, a final evaluation and checkpoint, the summary."""
-        cfg, progress, learner, stop = self.cfg, self.progress, self.learner, self.stop
+        progress, learner, stop = self.progress, self.learner, self.stop
         progress.frames = self.limiter.frames  # batches in flight at the stop were inserted too: the buffer is the truth
         clean = self.exit_code == 0 and not stop.code
         if clean:  # frames the loop never saw yielded still owe updates
@@ -444,7 +445,7 @@ class TrainingRun:
             "eval_return_stderr": progress.eval_return_stderr,
             "eval_episodes": cfg.eval_episodes,
             "eval_seed": progress.eval_seed,
-            "policy_version": learner.version,
+            "policy_version": self.publisher.version,
             "buffer_size": len(self.replay_buffer),
             "frames_lost_on_resume": self.lost_on_resume,
             "resumes": progress.resumes,
@@ -464,7 +465,7 @@ class TrainingRun:
         written with it draws the same episodes, and gets the same figure."""
         progress, video = self.progress, self.cfg.logger.video
         self._wait_for_compilation()  # its trace reads the exploration mode an evaluation sets
-        self.learner.load_actor(self.eval_policy.module[0])
+        self.publisher.load_into(self.eval_policy.module[0])
         seed = self.cfg.seed + EVAL_SEED
         result = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000, seed=seed,
                           record=int(video), every=TENSORBOARD_EVERY, max_frames=TENSORBOARD_FRAMES)
@@ -487,8 +488,9 @@ class TrainingRun:
             # The loop's own frame count stays: frames inserted since its last batch still owe their
             # updates. The update count is the learner's: a signal may land between two updates.
             saved = {**asdict(self.progress), "frames": frames, "updates": self.learner.updates}
-            return self.checkpointer.save(frames, {"learner": self.learner.state_dict(), "progress": saved},
-                                          self.replay_buffer)
+            # The version of the weights published last stays in the learner's entry, where it always was.
+            learner = {**self.learner.state_dict(), "version": self.publisher.version}
+            return self.checkpointer.save(frames, {"learner": learner, "progress": saved}, self.replay_buffer)
 
 
 def _video_render(cfg: TrainConfig) -> Render | None:
@@ -503,16 +505,19 @@ def _video_render(cfg: TrainConfig) -> Render | None:
     return Render(TENSORBOARD_SIZE)
 
 
-def _restore(checkpoint: Checkpoint, learner, replay_buffer, policy) -> Progress:
+def _restore(checkpoint: Checkpoint, learner, replay_buffer, publisher: WeightPublisher) -> Progress:
     state = checkpoint.state
     try:
         progress = Progress.from_state(state["progress"])
     except ValueError as err:
         raise ConfigError(f"checkpoint {checkpoint.path}: {err}") from None
     learner.load_state_dict(state["learner"])
+    if type(state["learner"].get("version")) is not int:
+        raise ConfigError("checkpoint: its learner state is not of the form offpolicy writes")
+    publisher.version = state["learner"]["version"]
     restore_buffer(checkpoint, replay_buffer)  # no rows when the run stopped before its first batch
     set_rng_state(state["rng"])
-    learner.publish(policy)
+    publisher.publish()
     progress.resumes += 1
     log.info("resumed from %s at %d frames, %d updates", checkpoint.path, progress.frames, learner.updates)
     return progress

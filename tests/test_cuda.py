@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from collectors.envs import inspect_env
+from collectors.publication import WeightPublisher
 from helpers import children, run
 from pipeline.bench import main as bench_main, make_bench_learner, synthetic_batch
 from collectors.replay import BatchesAhead, make_replay_buffer
@@ -133,12 +134,12 @@ def test_an_update_never_waits_for_the_gpu(algo):
 def test_workers_get_cpu_copies_of_the_cuda_actor():
     cfg = compose(["device=cuda", "env=HalfCheetah-v5"])  # the synthetic batch's sizes
     learner = make_learner(cfg, make_loss(cfg, inspect_env(cfg.env)))
-    policy = make_worker_policy(cfg, inspect_env(cfg.env), learner)
+    publisher = WeightPublisher(learner.loss.actor_network_params, make_worker_policy(cfg, inspect_env(cfg.env), learner))
     learner.update(synthetic_batch(256, torch.device("cpu")))
-    weights = learner.publish(policy)
+    weights = publisher.publish()
     assert all(t.device.type == "cpu" for t in weights.values(True, True))
     trained = learner.loss.actor_network_params.data.cpu()
-    assert (TensorDict.from_module(policy.module[0]).data == trained).all()
+    assert (TensorDict.from_module(publisher.policy.module[0]).data == trained).all()
 
 
 def test_sampled_batches_arrive_on_the_gpu(tmp_path):
