@@ -6,7 +6,7 @@
         count_batch  count its frames, read its returns and policy lag
         train_due    the updates the rate limiter admits (a weight push every publish_every)
         release      raise the workers' insert gate to what the updates consumed
-        periodic     log, evaluate, checkpoint when due
+        periodic     log, evaluate, checkpoint when due (``periodic.py``)
     recover(failure)   a worker failed: restart the workers, or end the run
     finish()           the updates still owed, a final evaluation and checkpoint, the summary
 
@@ -19,13 +19,11 @@ the signals in ``signals.py``, the counters and the session's measurements in ``
 from __future__ import annotations
 
 import contextlib
-import copy
 import logging
 import math
 import random
 import shutil
 import time
-from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 
@@ -46,14 +44,14 @@ from collectors.workers import Workers, start_workers
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpoint, Checkpointer, UnsafeCheckpoint, restore_buffer, set_rng_state
 from pipeline.config import ConfigError, TrainConfig
-from pipeline.evaluation import EVAL_SEED, evaluate
 from pipeline.learner import check_writes_priority, inductor_cache_dir
 from pipeline.machine import compiled_marker, cores as machine_cores
+from pipeline.periodic import Checkpoints, Evaluator, TrainLog, restore_learner
 from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed, default_run_dir, frames_lost, strict_json
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
-from pipeline.video import TENSORBOARD_EVERY, TENSORBOARD_FRAMES, TENSORBOARD_SIZE, VideoError, check_renders, require_extra, thumbnails
+from pipeline.video import TENSORBOARD_SIZE, VideoError, check_renders, require_extra
 
 log = logging.getLogger("offpolicy")
 
@@ -153,7 +151,7 @@ class TrainingRun:
 
     def __init__(self, cfg: TrainConfig, info: EnvInfo, run_dir: Path, resumed: Checkpoint | None):
         _seed(cfg.seed)
-        self.cfg, self.info, self.run_dir = cfg, info, run_dir
+        self.cfg, self.run_dir = cfg, run_dir
         self.learner = make_learner(cfg, make_loss(cfg, info))
         self.publisher = WeightPublisher(self.learner.loss.actor_network_params, make_worker_policy(cfg, info, self.learner))
         replay = cfg.replay
@@ -165,7 +163,6 @@ class TrainingRun:
         if replay.prioritized:
             check_writes_priority(self.learner.loss, probe_batch(cfg.env))
         self.sampler = BatchesAhead(self.replay_buffer, cfg.algo.batch_size, self.learner.device)
-        self.checkpointer = Checkpointer(run_dir / "checkpoints")
         self.progress, self.lost_on_resume = Progress(), 0
         if resumed is not None:
             self.progress = _restore(resumed, self.learner, self.replay_buffer, self.publisher)
@@ -181,12 +178,10 @@ class TrainingRun:
             workers=cfg.collector.workers, frames_per_batch=cfg.collector.frames_per_batch,
             frames=self.progress.frames, updates=self.learner.updates,
         )
-        self.eval_policy = copy.deepcopy(self.publisher.policy)  # loaded at each evaluation, never pushed
-        self.eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg))
-        self.logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
-        self.fault_dir = run_dir / "faults"
-        shutil.rmtree(self.fault_dir, ignore_errors=True)
-        self.fault_dir.mkdir()
+        eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg))
+        logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
+        shutil.rmtree(run_dir / "faults", ignore_errors=True)
+        (run_dir / "faults").mkdir()
         self.threads = cfg.threads or torch.get_num_threads()
         # threads=0 adapts between 1 and the process's count; a GPU learner keeps its own.
         adaptive = not cfg.threads and self.learner.device.type == "cpu" and self.threads > 1
@@ -194,11 +189,17 @@ class TrainingRun:
         log.info("learner threads: %s", f"measured, 1 to {self.threads} (threads=N fixes it)" if adaptive else self.threads)
         self.stats = SessionStats(self.progress.frames, self.learner.updates, cfg.total_frames)
         self.wall_before = self.progress.wall_time_s
+        self.train_log = TrainLog(cfg.logger.log_every, self.progress, self.stats, logger)
+        self.evaluator = Evaluator(cfg, self.progress, logger, self.publisher, eval_env, info.max_episode_steps or 1000,
+                                   self._wall_time_s)
+        self.checkpoints = Checkpoints(cfg.checkpoint_every, self.progress, run_dir / "checkpoints", self.replay_buffer,
+                                       self.limiter, self.learner, self.publisher)
         self.written = self.replay_buffer.write_count  # the frames read for returns and lag so far
         self.compile_started: float | None = None  # when compile_ahead started (0: nothing to compile)
         self.workers: Workers | None = None  # started at the loop's top, and again after a failure
         self.stop = StopSignals()
-        self.exit_code, self.error, self.batch = 0, "", None
+        self.exit_code, self.error = 0, ""
+        self.sampled_batch = None  # the last batch trained on: its age is logged
 
     def run(self) -> dict:
         """Train to ``total_frames``, or until a signal or a failure the workers cannot survive;
@@ -255,7 +256,7 @@ class TrainingRun:
         )
         workers = start_workers(
             cfg.collector.backend, cfg.env, self.publisher.policy, self.replay_buffer, self.limiter.gate, shape,
-            fault_dir=self.fault_dir, timeout=cfg.collector.timeout_s, batch_timeout=cfg.collector.batch_timeout_s,
+            fault_dir=self.run_dir / "faults", timeout=cfg.collector.timeout_s, batch_timeout=cfg.collector.batch_timeout_s,
             finished=self._release_when_all_in, cpus_per_worker=cfg.ray.cpus_per_worker,
         )
         self.tuner.apply()
@@ -316,8 +317,8 @@ class TrainingRun:
         for _ in range(self.limiter.updates_due(self.progress.frames, learner.updates)):
             self.stats.updating(learner.updates)
             with self.stop.deferred():
-                self.batch = self.workers.on_buffer(self._sample)
-                self._update(self.batch, self.workers.on_buffer)
+                self.sampled_batch = self.workers.on_buffer(self._sample)
+                self._update(self.sampled_batch, self.workers.on_buffer)
                 if learner.updates % self.cfg.publish_every == 0:
                     pushed = time.perf_counter()
                     self.workers.push(self.publisher.publish())
@@ -337,26 +338,26 @@ class TrainingRun:
 
     def periodic(self) -> None:
         """Rates, then the log, evaluation and checkpoint that are due, and the progress bar."""
-        cfg, progress, learner, stats = self.cfg, self.progress, self.learner, self.stats
-        rates = stats.measure(progress.frames, learner.updates, self.limiter.measured(progress.frames, learner.updates))
-        if stats.meter.sums and progress.frames - progress.last_log_frames >= cfg.logger.log_every:
-            progress.last_log_frames = progress.frames
-            lag = {"policy_lag": stats.lags[-1] if stats.lags else 0.0,
-                   "sample_age": policy_lag(self.batch, self.publisher.version)}
-            _log_train(self.logger, progress.frames, stats.meter.pop_means(), rates, lag, len(self.replay_buffer))
-            self.logger.log_scalar("train/worker_restarts", stats.restarts, step=progress.frames)
-            if stats.train_returns:
-                self.logger.log_scalar("train/episode_return", sum(stats.train_returns) / len(stats.train_returns),
-                                       step=progress.frames)
-                stats.train_returns.clear()
-        if progress.frames - progress.last_eval_frames >= cfg.eval_every:
+        frames, updates = self.progress.frames, self.learner.updates
+        rates = self.stats.measure(frames, updates, self.limiter.measured(frames, updates))
+        if self.train_log.due(frames):
+            self.train_log.run(frames, self.sampled_batch, self.publisher.version, len(self.replay_buffer))
+        if self.evaluator.due(frames):
             self._evaluate()
-        if progress.frames - progress.last_checkpoint_frames >= cfg.checkpoint_every:
-            progress.wall_time_s = self.wall_before + time.monotonic() - stats.start
-            self.workers.on_buffer(self._checkpoint)
-        self.bar.update(progress.frames - self.bar.n)
+        if self.checkpoints.due(frames):
+            self.progress.wall_time_s = self._wall_time_s()
+            self.workers.on_buffer(self.checkpoints.run)
+        self.bar.update(frames - self.bar.n)
         self.bar.set_postfix(fps=f"{rates['env_frames_per_s']:.0f}", ups=f"{rates['updates_per_s']:.0f}",
-                             eval=f"{progress.eval_return_mean:.1f}")
+                             eval=f"{self.progress.eval_return_mean:.1f}")
+
+    def _evaluate(self) -> None:
+        self._wait_for_compilation()  # its trace reads the exploration mode an evaluation sets
+        self.evaluator.run(self.progress.frames)
+
+    def _wall_time_s(self) -> float:
+        """The run's wall time: its sessions before this one, and this one's so far."""
+        return self.wall_before + time.monotonic() - self.stats.start
 
     def recover(self, failure: WorkerFailure) -> bool:
         """After a worker's failure: restart the workers with the current weights (True), or end
@@ -404,8 +405,8 @@ class TrainingRun:
             for _ in range(self.limiter.updates_due(progress.frames, learner.updates)):
                 self._update(self._sample())
             progress.updates = learner.updates
-        progress.wall_time_s = self.wall_before + time.monotonic() - self.stats.start
-        if clean and progress.last_eval_frames != progress.frames:
+        progress.wall_time_s = self._wall_time_s()
+        if clean and self.evaluator.last != progress.frames:
             stop.armed = True  # the final evaluation may be cut short; the checkpoint after it is not
             try:
                 self._evaluate()
@@ -414,16 +415,15 @@ class TrainingRun:
             stop.armed = False
         self.exit_code = self.exit_code or stop.code
         try:
-            final = self._checkpoint()
+            final = self.checkpoints.run()
         except WriteLockLost:  # a worker stopped mid-write left the lock held; all workers are gone now
             self.replay_buffer.share(True)
-            final = self._checkpoint()
-        self.eval_env.close()
+            final = self.checkpoints.run()
+        self.evaluator.close()
         (self.run_dir / "insert_gate").unlink()
         summary = self.summary(final)
         (self.run_dir / "summary.json").write_text(strict_json(summary, indent=2))
-        self.logger.experiment.flush()
-        self.logger.experiment.close()
+        self.train_log.close()
         return summary
 
     def summary(self, checkpoint: Path) -> dict:
@@ -460,38 +460,6 @@ class TrainingRun:
             "checkpoint": str(checkpoint),
         }
 
-    def _evaluate(self) -> None:
-        """The same seeds at every evaluation, recorded: ``offpolicy eval`` of the checkpoint
-        written with it draws the same episodes, and gets the same figure."""
-        progress, video = self.progress, self.cfg.logger.video
-        self._wait_for_compilation()  # its trace reads the exploration mode an evaluation sets
-        self.publisher.load_into(self.eval_policy.module[0])
-        seed = self.cfg.seed + EVAL_SEED
-        result = evaluate(self.eval_policy, self.eval_env, self.info.max_episode_steps or 1000, seed=seed,
-                          record=int(video), every=TENSORBOARD_EVERY, max_frames=TENSORBOARD_FRAMES)
-        progress.eval_return_mean, progress.eval_return_std = result.mean, result.std
-        progress.eval_return_stderr, progress.eval_seed = result.stderr, seed
-        progress.last_eval_frames = progress.frames
-        self.logger.log_scalar("eval/return_mean", result.mean, step=progress.frames)
-        self.logger.log_scalar("eval/return_std", result.std, step=progress.frames)
-        self.logger.log_scalar("eval/wall_time_s", self.wall_before + time.monotonic() - self.stats.start, step=progress.frames)
-        if video and result.frames[0]:
-            clip = torch.from_numpy(thumbnails(result.frames[0], TENSORBOARD_SIZE)).permute(0, 3, 1, 2)
-            self.logger.log_video("eval/video", clip.unsqueeze(0), step=progress.frames, fps=result.fps)
-
-    def _checkpoint(self) -> Path:
-        """Written under the buffer's write lock: no worker writes while the buffer is copied, so the
-        frame counter and the stored frames agree."""
-        with self.replay_buffer.write_lock:
-            frames = self.limiter.frames
-            self.progress.last_checkpoint_frames = frames
-            # The loop's own frame count stays: frames inserted since its last batch still owe their
-            # updates. The update count is the learner's: a signal may land between two updates.
-            saved = {**asdict(self.progress), "frames": frames, "updates": self.learner.updates}
-            # The version of the weights published last stays in the learner's entry, where it always was.
-            learner = {**self.learner.state_dict(), "version": self.publisher.version}
-            return self.checkpointer.save(frames, {"learner": learner, "progress": saved}, self.replay_buffer)
-
 
 def _video_render(cfg: TrainConfig) -> Render | None:
     """With ``logger.video``, evaluation envs that render, checked to render before any worker starts."""
@@ -511,10 +479,7 @@ def _restore(checkpoint: Checkpoint, learner, replay_buffer, publisher: WeightPu
         progress = Progress.from_state(state["progress"])
     except ValueError as err:
         raise ConfigError(f"checkpoint {checkpoint.path}: {err}") from None
-    learner.load_state_dict(state["learner"])
-    if type(state["learner"].get("version")) is not int:
-        raise ConfigError("checkpoint: its learner state is not of the form offpolicy writes")
-    publisher.version = state["learner"]["version"]
+    restore_learner(state["learner"], learner, publisher)
     restore_buffer(checkpoint, replay_buffer)  # no rows when the run stopped before its first batch
     set_rng_state(state["rng"])
     publisher.publish()
@@ -538,13 +503,3 @@ def _seed(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-
-
-def _log_train(logger, frames: int, stats: dict, rates: dict, lag: dict, buffer_size: int) -> None:
-    for key, value in stats.items():
-        logger.log_scalar(f"train/{key}", value, step=frames)
-    for key, value in rates.items():
-        logger.log_scalar(f"perf/{key}", value, step=frames)
-    for key, value in lag.items():
-        logger.log_scalar(f"train/{key}", value, step=frames)
-    logger.log_scalar("train/buffer_size", buffer_size, step=frames)

@@ -13,8 +13,9 @@ from collectors.exploration import VERSION_KEY, exploration_policy
 from collectors.publication import WeightPublisher, policy_lag
 from losses import TD3Loss, make_deterministic_actor, make_qvalue
 from pipeline.builder import make_learner, make_loss, make_worker_policy
-from pipeline.config import compose
+from pipeline.config import ConfigError, compose
 from pipeline.learner import Learner, build_loss
+from pipeline.periodic import restore_learner
 from tests.test_losses import ACT, GAMMA, OBS, WIDTH, box, make_batch
 
 
@@ -47,6 +48,21 @@ def test_each_publication_copies_the_weights_under_the_next_version(ou_noise):
     with torch.no_grad():
         next(iter(params.values(True, True))).add_(1.0)
     assert not _same(policy.module[0], params), "the workers' copy shares no memory with the live weights"
+
+
+def test_the_version_is_restored_from_where_checkpoints_keep_it():
+    trained = _td3()
+    trained.update(make_batch(32))
+    saved = {**copy.deepcopy(trained.state_dict()), "version": 7}  # the checkpoint's learner entry, as ever
+    learner = _td3()
+    publisher = WeightPublisher(learner.loss.actor_network_params,
+                                exploration_policy(copy.deepcopy(learner.loss.actor_network), box(), stochastic=False))
+    restore_learner(saved, learner, publisher)
+    assert (learner.updates, publisher.version) == (1, 7)
+    publisher.publish()
+    assert publisher.version == 8 and _same(publisher.policy.module[0], trained.loss.actor_network_params)
+    with pytest.raises(ConfigError, match="^checkpoint: its learner state is not of the form offpolicy writes$"):
+        restore_learner({**saved, "version": "7"}, learner, publisher)
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
