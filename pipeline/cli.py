@@ -60,11 +60,11 @@ def _main(argv: list[str]) -> int:
     if command == "export":
         return _export(rest)
     if command == "bench":
-        from pipeline.bench import main as bench
+        from pipeline.bench.cli import main as bench
 
         return bench(rest)
     if command == "learning":
-        from pipeline.learning import main as learning
+        from pipeline.bench.learning import main as learning
 
         return learning(rest)
     return _fail(f"unknown command {command!r}\n{USAGE}")

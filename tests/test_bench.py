@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import pytest
 import torch
 
-from pipeline.bench import ACT_DIM, OBS_DIM, floor_markdown, matmul_floor
+from pipeline.bench.learner import ACT_DIM, OBS_DIM, floor_markdown, matmul_floor
 from pipeline.cli import main
 from pipeline.config import compose
 
@@ -33,7 +34,7 @@ def test_the_free_env_is_the_real_one_to_torchrl():
     cost of collecting from the real env less the simulator's."""
     from torchrl.envs.utils import check_env_specs
 
-    from pipeline.bench import _FreeEnv, collection_ceiling
+    from pipeline.bench.collection import _FreeEnv, collection_ceiling
 
     check_env_specs(_FreeEnv("Pendulum-v1", 4))
     assert collection_ceiling(10_000, 4, 400.0) == pytest.approx(400 / 800)  # 4 steps of 100 µs, then 400 µs
@@ -41,7 +42,7 @@ def test_the_free_env_is_the_real_one_to_torchrl():
 
 @pytest.mark.slow  # three fresh processes (25 s on 2 cores); test_quick_bench_writes_every_part runs them too
 def test_the_collector_floor_and_the_workers_policy_are_timed_in_fresh_processes():
-    from pipeline.bench import collector_floor, policy_forward_us
+    from pipeline.bench.collection import collector_floor, policy_forward_us
 
     assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3) > 0
     assert collector_floor("Pendulum-v1", 4, 64, seconds=0.3, track_traj_ids=False) > 0
@@ -127,18 +128,36 @@ def test_simulator_part_alone(tmp_path):
 
 
 def test_replay_part_times_uniform_and_prioritized_side_by_side():
-    from pipeline.bench import bench_replay
+    from pipeline.bench.replay import bench_replay
 
     result = bench_replay("ddpg", 64, frames=2000, rounds=2, updates_per_round=5)
     assert result["uniform_updates_per_s"] > 0 and result["prioritized_updates_per_s"] > 0
     assert len(result["rounds"]["uniform"]) == len(result["rounds"]["prioritized"]) == 2
 
 
+def test_the_collector_options_part_times_each_option_in_two_rounds(monkeypatch):
+    from pipeline.bench import collection
+    from pipeline.bench.measure import Report
+
+    calls = []
+
+    def floor(env_id, envs, frames_per_batch, seconds, **options):
+        calls.append(options)
+        return 100.0 + len(calls)
+
+    monkeypatch.setattr(collection, "collector_floor", floor)
+    report = Report()
+    collection.options_part(argparse.Namespace(env="Pendulum-v1", quick=True), report)
+    assert calls == [*collection.COLLECTOR_OPTIONS.values()] * 2
+    assert report.records["collector_options"]["track_traj_ids=False"] == [103.0, 109.0]
+    assert "| track_traj_ids=False | 103 | 109 |" in report.sections[-1]
+
+
 def test_simulators_at_once_are_measured_together_and_end():
     """The hardware ceiling for k workers: k raw simulators stepping at the same time."""
     import multiprocessing
 
-    from pipeline.simulator import simulate_together
+    from pipeline.bench.simulator import simulate_together
 
     assert simulate_together("Pendulum-v1", 2, 0.5) > 1000
     assert not multiprocessing.active_children()
@@ -154,7 +173,7 @@ def _exit_without_a_result(queue, code: int) -> None:
 def test_a_measuring_process_that_dies_is_an_error_not_a_wait(code):
     import multiprocessing
 
-    from pipeline.simulator import in_fresh_processes
+    from pipeline.bench.simulator import in_fresh_processes
 
     with pytest.raises(RuntimeError, match=f"the floor: a process exited with code {code} and no result"):
         in_fresh_processes(_exit_without_a_result, (code,), "the floor", processes=2)
@@ -174,7 +193,7 @@ def test_a_bad_set_up_stops_the_learning_grid_before_any_run_trains(tmp_path, ca
 
 @pytest.mark.slow
 def test_the_compile_bench_finds_a_warm_compilation_cheaper_than_a_cold_one():
-    from pipeline.bench import bench_compile
+    from pipeline.bench.compilation import bench_compile
 
     c = bench_compile("Pendulum-v1", updates=50)
     assert 0 < c["compile_warm_s"] < c["compile_cold_s"], c

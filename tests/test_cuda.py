@@ -20,7 +20,8 @@ from tensordict import TensorDict
 from collectors.envs import inspect_env
 from collectors.publication import WeightPublisher
 from helpers import children, run
-from pipeline.bench import main as bench_main, make_bench_learner, synthetic_batch
+from pipeline.bench.cli import main as bench_main
+from pipeline.bench.learner import make_bench_learner, synthetic_batch
 from collectors.replay import BatchesAhead, make_replay_buffer
 from pipeline.builder import make_learner, make_loss, make_worker_policy
 from pipeline.checkpoint import Checkpointer, load_state, rng_state, set_rng_state

@@ -112,7 +112,7 @@ def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, m
 def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_step(tmp_path):
     """The references' own measure: the value at that step of each curve of the mean over seeds, theirs
     shifted by their warm-up frames where their steps leave it out, offpolicy's interpolated."""
-    from pipeline.learning import markdown_table, reference_at, reference_curves
+    from pipeline.bench.learning import markdown_table, reference_at, reference_curves
 
     tianshou = {int(s): m for s, m, _ in reference_curves()["tianshou_sac"]["curves"]["Hopper"]}
     assert reference_at("tianshou_sac", "Hopper", 110_000) == pytest.approx(tianshou[100_000])  # its 10k warm-up
@@ -129,7 +129,7 @@ def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_s
 
 
 def test_seeds_evaluated_at_different_frames_share_one_curve():
-    from pipeline.learning import seed_curves
+    from pipeline.bench.learning import seed_curves
 
     steps, values = seed_curves([{100: 0.0, 200: 10.0, 300: 20.0}, {150: 4.0, 300: 8.0}])
     assert steps == [150, 200, 300]
@@ -207,7 +207,7 @@ def test_a_run_without_its_tensorboard_files_reports_from_its_eval_curve(tmp_pat
     is read again from the tensorboard file, never trusted."""
     import json
 
-    from pipeline.learning import EVAL_CURVE, eval_curve
+    from pipeline.bench.learning import EVAL_CURVE, eval_curve
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -227,7 +227,7 @@ def test_compare_puts_grids_side_by_side(tmp_path, capsys):
     """``--compare``: a row per env, algo and grid, and a plot per env."""
     import json
 
-    from pipeline.learning import main
+    from pipeline.bench.learning import main
 
     for name, finals in (("uniform", [-150.0, -170.0]), ("n_step3", [-140.0, -160.0])):
         folder = tmp_path / name

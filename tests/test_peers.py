@@ -7,7 +7,7 @@ import importlib.util
 
 import pytest
 
-from pipeline import peers
+from pipeline.bench import peers
 
 SOTA = peers.Path(__file__).resolve().parents[2] / "shared" / "anchors" / "torchrl-sota-sac"
 

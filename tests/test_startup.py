@@ -92,7 +92,7 @@ def test_sigint_during_the_first_compilation_ends_the_run_at_once_with_its_check
 
 def test_the_startup_bench_measures_a_restart_from_the_command():
     """``offpolicy bench --parts startup``: every figure measured, the worker it killed restarted."""
-    from pipeline.bench import bench_ready, bench_startup
+    from pipeline.bench.startup import bench_ready, bench_startup
 
     ready = bench_ready("Pendulum-v1", 1, "forkserver")
     assert 0 < ready["ready_s"] <= ready["first_batch_s"] < 60, ready

@@ -89,7 +89,7 @@ def test_a_compiled_learner_runs_on_the_count_set_after_it_compiled():
     the compiled kernels must not keep the count they were compiled at."""
     import threading
 
-    from pipeline.bench import make_bench_learner, synthetic_batch
+    from pipeline.bench.learner import make_bench_learner, synthetic_batch
 
     torch.set_num_threads(2)
     learner = make_bench_learner("sac", "ours", True, torch.device("cpu"), width=64)

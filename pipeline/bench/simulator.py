@@ -1,4 +1,5 @@
-"""The simulator limit: raw gymnasium steps/s, alone and with several processes at once.
+"""``offpolicy bench --parts simulator``: raw gymnasium steps/s of the env in one process,
+random actions, and with several processes at once; and the fresh processes other parts measure in.
 
 A light module (gymnasium and mujoco only), so that the processes spawned to step the env at the same
 time start in a second, without torch.
@@ -32,6 +33,12 @@ def simulate(env_id: str, seconds: float, barrier=None) -> tuple[int, float, flo
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
     return steps, wall, cpu
+
+
+def simulator_limit(env_id: str, seconds: float = 3.0) -> float:
+    """Raw ``env.step`` calls per second in this process, resets included."""
+    steps, wall, _ = simulate(env_id, seconds)
+    return steps / wall
 
 
 def _simulate_into(queue, env_id: str, seconds: float, barrier) -> None:

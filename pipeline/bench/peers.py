@@ -33,6 +33,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from pipeline.bench.measure import Report
+
 #: Random frames before the first update, for every peer.
 LEARNING_STARTS = 1000
 
@@ -190,3 +192,9 @@ def _rate(row: dict) -> str:
         return f"skipped: {row['skipped']}"
     each = row.get("rounds_updates_per_s")
     return f"{row['updates_per_s']:.1f}" + (" (" + ", ".join("–" if x is None else f"{x:.1f}" for x in each) + ")" if each else "")
+
+
+def part(args, report: Report) -> None:
+    """Stable-Baselines3, SBX, TorchRL's sota script and ours, one after the other, in rounds."""
+    peers = bench_peers(args.env, args.peer_steps, args.peer_frames, args.sota_sac, args.peer_rounds)
+    report.add(markdown(peers), peers=peers)
