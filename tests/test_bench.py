@@ -95,6 +95,8 @@ def test_quick_bench_writes_every_part(tmp_path):
         ("bench --batch-sizes 256,0", "--batch-sizes"),
         ("bench --threads -1", "--threads"),
         ("bench --e2e-frames 256", "--e2e-frames"),
+        ("bench --e2e-shapes 1x0", "--e2e-shapes"),
+        ("bench --e2e-shapes 16", "--e2e-shapes"),
         ("bench --parts simulator --env NoSuchEnv-v0", "NoSuchEnv-v0"),
         ("bench --parts collection --env CartPole-v1", "CartPole-v1"),  # a discrete action space
         ("learning --algos sac_v2", "'sac_v2'"),
@@ -151,6 +153,27 @@ def test_the_collector_options_part_times_each_option_in_two_rounds(monkeypatch)
     assert calls == [*collection.COLLECTOR_OPTIONS.values()] * 2
     assert report.records["collector_options"]["track_traj_ids=False"] == [103.0, 109.0]
     assert "| track_traj_ids=False | 103 | 109 |" in report.sections[-1]
+
+
+def test_the_end_to_end_shapes_replace_its_set_ups_and_interleave(monkeypatch):
+    from pipeline.bench import e2e
+    from pipeline.bench.measure import Report
+
+    runs = []
+
+    def run(env_id, frames, rate, **kwargs):
+        runs.append(kwargs)
+        return {**kwargs, "updates_per_s_steady": float(len(runs)), "env_frames_per_s": 1.0, "env_frames_per_s_steady": 1.0}
+
+    monkeypatch.setattr(e2e, "bench_end_to_end", run)
+    monkeypatch.setattr(e2e, "_end_to_end_line", lambda e, sb3, quick: f"{e['workers']}x{e['envs_per_worker']}")
+    args = argparse.Namespace(env="Pendulum-v1", quick=True, repeats=2, e2e_frames=1000, e2e_compile=True,
+                              e2e_shapes=[(1, 16), (1, 64)])
+    report = Report()
+    e2e.part(args, report)
+    assert [(r["envs_per_worker"], r["compile"]) for r in runs] == [(16, True), (64, True)] * 2
+    assert report.sections[1:] == ["1x16", "1x64"] and "end_to_end" not in report.records
+    assert [r["updates_per_s_steady"] for r in report.records["end_to_end_1x64"]["rounds"]] == [2.0, 4.0]
 
 
 def test_simulators_at_once_are_measured_together_and_end():

@@ -50,6 +50,17 @@ def _sizes(text: str) -> list[int]:
     return [positive_int(size) for size in text.split(",")]
 
 
+def _shapes(text: str) -> list[tuple[int, int]]:
+    """``1x16,1x64``: (workers, envs per worker) pairs."""
+    shapes = []
+    for shape in text.split(","):
+        workers, x, envs = shape.partition("x")
+        if not x:
+            raise argparse.ArgumentTypeError(f"not WORKERSxENVS: {shape!r}")
+        shapes.append((positive_int(workers), positive_int(envs)))
+    return shapes
+
+
 def plot(collected: list[dict], learners: list[dict], path: Path) -> None:
     """Collection frames/s per configuration and learner updates/s per loss, as bars."""
     try:
@@ -102,6 +113,12 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--e2e-frames", type=_e2e_frames, default=None,
                         help=f"frames of each end-to-end run (default {e2e.E2E_FRAMES:,}; --quick 1,000): a longer run "
                              "pays its start-up over more frames")
+    parser.add_argument("--e2e-shapes", type=_shapes, default=None,
+                        help="comma-separated WORKERSxENVS (e.g. 1x16,1x64): the end-to-end part's set-ups, in place of "
+                             "the defaults and the batched shape")
+    parser.add_argument("--e2e-compile", choices=("true", "false"), default=None,
+                        help="compile the end-to-end runs of the defaults or of --e2e-shapes (default: as the defaults "
+                             "choose for the run's length)")
     parser.add_argument("--peer-steps", type=positive_int, default=2000,
                         help="the peers part: updates each peer is timed over (TorchRL's script: the difference of its two runs)")
     parser.add_argument("--peer-rounds", type=positive_int, default=1,
@@ -115,6 +132,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.e2e_frames is None:
         args.e2e_frames = 1000 if args.quick else e2e.E2E_FRAMES
+    if args.e2e_compile is not None:
+        args.e2e_compile = args.e2e_compile == "true"
     parts = set(args.parts.split(","))
     if parts - PARTS:
         parser.error(f"--parts: unknown part {sorted(parts - PARTS)[0]!r}; accepted: {', '.join(sorted(PARTS))}")

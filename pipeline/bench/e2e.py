@@ -134,11 +134,16 @@ def part(args, report: Report) -> None:
 
     # the defaults, as compose chooses them for a run of this length (pipeline/machine.py)
     default_compile = compose([f"env={args.env}", f"total_frames={args.e2e_frames}", "init_random_frames=256"]).compile
-    setups = {"end_to_end": {"compile": default_compile}}
-    if not args.quick:
-        workers, envs = BATCHED_SHAPE
-        setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs, "compile": False}
-        setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
+    compile = default_compile if args.e2e_compile is None else args.e2e_compile
+    if args.e2e_shapes:
+        setups = {f"end_to_end_{workers}x{envs}": {"workers": workers, "envs_per_worker": envs, "compile": compile}
+                  for workers, envs in args.e2e_shapes}
+    else:
+        setups = {"end_to_end": {"compile": compile}}
+        if not args.quick:
+            workers, envs = BATCHED_SHAPE
+            setups["end_to_end_batched"] = {"workers": workers, "envs_per_worker": envs, "compile": False}
+            setups["end_to_end_compiled"] = {"workers": workers, "envs_per_worker": envs, "compile": True}
     # Stable-Baselines3 right before the runs and after each round of them (full runs only):
     # their mean brackets the runs, as the learner alone does each run.
     sb3_runs = [] if args.quick else [bench_sb3(args.env, 2000)]
