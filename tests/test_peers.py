@@ -1,5 +1,5 @@
 """``offpolicy bench --parts peers``: each peer measured or skipped with its reason, and the
-ratios of ours to each against the speed targets."""
+ratio of ours to each."""
 
 from __future__ import annotations
 
@@ -36,15 +36,18 @@ def test_a_peer_is_timed_and_leaves_no_log_folder(library, module, tmp_path, mon
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")]  # the logger's folder name
 
 
-def test_the_table_gives_each_ratio_against_its_target():
+def test_the_table_gives_ours_over_each_peer_and_no_verdict():
     report = peers.combine_rounds("HalfCheetah-v5", [{
         "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
         "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}])
     table = peers.markdown(report)
-    assert "| ours, defaults (1 × 16 envs, compile=true) | 120.0 | – | |" in table
-    assert "| SBX (JAX) | 100.0 | 1.20× | ≥ 1.25× (not met) |" in table
-    assert "| Stable-Baselines3 | 50.0 | 2.40× | ≥ 2.0× (met) |" in table
-    assert "skipped: no folder" in table
+    assert "| | updates/s | ours ÷ it |" in table
+    assert "| ours, defaults (1 × 16 envs, compile=true) | 120.0 | – |" in table
+    assert "| SBX (JAX) | 100.0 | 1.20× |" in table
+    assert "| Stable-Baselines3 | 50.0 | 2.40× |" in table
+    assert "| TorchRL sota-implementations/sac/sac.py | skipped: no folder | – |" in table
+    assert report["sbx"]["ours_over_it"] == 1.2 and report["sb3"]["ours_over_it"] == 2.4
+    assert "target" not in table and "met" not in table
 
 
 def test_rounds_alternate_ours_and_take_the_median_of_each_rounds_ratio(monkeypatch):
@@ -67,7 +70,7 @@ def test_rounds_alternate_ours_and_take_the_median_of_each_rounds_ratio(monkeypa
     assert "no --sota-sac folder" in report["torchrl_sota"]["skipped"] and report["torchrl_sota"]["ours_over_it"] is None
     table = peers.markdown(report)
     assert "3 rounds, medians" in table
-    assert "| SBX (JAX) | 90.0 (100.0, 80.0, 90.0) | 1.12× (1.20, 1.12, 1.10) | ≥ 1.25× (not met) |" in table
+    assert "| SBX (JAX) | 90.0 (100.0, 80.0, 90.0) | 1.12× (1.20, 1.12, 1.10) |" in table
 
 
 @pytest.mark.slow

@@ -125,8 +125,7 @@ def _last_line(text: str) -> str:
     return lines[-1][:300] if lines else "no output"
 
 
-#: The speed the defaults aim at, as ours ÷ the peer's updates/s.
-TARGETS = {"sbx": 1.25, "sb3": 2.0, "torchrl_sota": 3.0}
+#: The peers, as the table names them.
 NAMES = {"sbx": "SBX (JAX)", "sb3": "Stable-Baselines3", "torchrl_sota": "TorchRL sota-implementations/sac/sac.py"}
 
 
@@ -150,7 +149,7 @@ def combine_rounds(env_id: str, measured: list[dict]) -> dict:
     """One report from the rounds: each row the median of its rates, each ratio the median of the
     rounds' own ratios (a peer skipped in a round leaves that round out)."""
     report = {"env": env_id, "rounds": len(measured)}
-    for name in ("ours", *TARGETS):
+    for name in ("ours", *NAMES):
         rows = [m[name] for m in measured]
         timed = [row for row in rows if "updates_per_s" in row]
         if not timed:
@@ -159,7 +158,7 @@ def combine_rounds(env_id: str, measured: list[dict]) -> dict:
         report[name] = {**timed[0], "updates_per_s": statistics.median(r["updates_per_s"] for r in timed)}
         if len(measured) > 1:
             report[name]["rounds_updates_per_s"] = [row.get("updates_per_s") for row in rows]
-    for peer in TARGETS:
+    for peer in NAMES:
         ratios = [m["ours"]["updates_per_s"] / m[peer]["updates_per_s"] for m in measured
                   if m["ours"].get("updates_per_s") and m[peer].get("updates_per_s")]
         report[peer]["ours_over_it"] = statistics.median(ratios) if ratios else None
@@ -172,18 +171,17 @@ def markdown(report: dict) -> str:
     rounds = report.get("rounds", 1)
     how = "one after the other" if rounds == 1 else f"{rounds} rounds, medians (each round's in brackets)"
     rows = [f"SAC on {report['env']} at UTD 1, B=256, 256 × 256, updates/s after learning starts, {how}:",
-            "", "| | updates/s | ours ÷ it | target |", "|---|---|---|---|"]
+            "", "| | updates/s | ours ÷ it |", "|---|---|---|"]
     ours_row = report["ours"]
     shape = (f" ({ours_row['workers']} × {ours_row['envs_per_worker']} envs, compile={str(ours_row['compile']).lower()})"
              if "workers" in ours_row else "")
-    rows.append(f"| ours, defaults{shape} | {_rate(ours_row)} | – | |")
-    for peer, target in TARGETS.items():
+    rows.append(f"| ours, defaults{shape} | {_rate(ours_row)} | – |")
+    for peer, name in NAMES.items():
         r = report[peer]
         ratio = f"{r['ours_over_it']:.2f}×" if r.get("ours_over_it") else "–"
         if r.get("rounds_ours_over_it"):
             ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_ours_over_it"]) + ")"
-        met = "" if not r.get("ours_over_it") else " (met)" if r["ours_over_it"] >= target else " (not met)"
-        rows.append(f"| {NAMES[peer]} | {_rate(r)} | {ratio} | ≥ {target}×{met} |")
+        rows.append(f"| {name} | {_rate(r)} | {ratio} |")
     return "\n".join(rows)
 
 
