@@ -60,6 +60,8 @@ class Algorithm:
     config: ClassVar[type[AlgoConfig]]
     #: ``module:Class`` of the loss, named so that reading the registry imports no torch
     loss: ClassVar[str]
+    #: TorchRL's own loss of the algorithm, which the bench measures beside it ("" for none)
+    torchrl_loss: ClassVar[str] = ""
     #: a policy that explores by sampling itself (SAC), or a deterministic one plus action noise
     stochastic: ClassVar[bool]
     #: the deterministic policy an evaluation and an export run, in words
@@ -75,8 +77,9 @@ class Algorithm:
         """Its option of the algo group: its config with its own values."""
         return self.config(name=self.name, **self.defaults)
 
-    def loss_class(self) -> type:
-        module, _, name = self.loss.partition(":")
+    def loss_class(self, torchrl: bool = False) -> type:
+        """Its loss class, or TorchRL's loss of the same algorithm."""
+        module, _, name = (self.torchrl_loss if torchrl else self.loss).partition(":")
         return getattr(importlib.import_module(module), name)
 
     def actor(self, a: AlgoConfig, info):

@@ -18,6 +18,7 @@ class DDPG(Deterministic):
     name = "ddpg"
     config = DDPGConfig
     loss = "losses:DDPGLoss"
+    torchrl_loss = "torchrl.objectives:DDPGLoss"
     # a target actor, as the paper has (TorchRL's DDPGLoss bootstraps from the online one)
     paper_settings = {"delay_actor": True}
 

@@ -26,6 +26,7 @@ class SAC(Algorithm):
     name = "sac"
     config = SACConfig
     loss = "losses:SACLoss"
+    torchrl_loss = "torchrl.objectives:SACLoss"
     stochastic = True
     policy = "deterministic: tanh of the mean"
 

@@ -25,6 +25,7 @@ class TD3(Deterministic):
     name = "td3"
     config = TD3Config
     loss = "losses:TD3Loss"
+    torchrl_loss = "torchrl.objectives:TD3Loss"
     # Fujimoto et al. 2018's code: the smoothing noise in action half-ranges
     paper_settings = {"relative_noise": True}
 

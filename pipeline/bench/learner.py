@@ -7,18 +7,18 @@ no update on this machine's threads can pass.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 from dataclasses import asdict, dataclass
 from functools import partial
 
 import torch
-import torchrl.objectives as trl
 from tensordict import TensorDict
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.data import Bounded
 from torchrl.objectives import LossModule, SoftUpdate
 
-from losses import make_deterministic_actor, make_qvalue, make_tanh_normal_actor
+from collectors.envs import EnvInfo
 from pipeline.algos import ALGORITHMS
 from pipeline.bench.measure import Report, interleaved_rounds, settle
 from pipeline.learner import Learner, build_loss
@@ -53,19 +53,18 @@ def synthetic_batch(batch_size: int, device: torch.device) -> TensorDict:
 
 
 def _bench_loss(algo: str, impl: str, width: int) -> LossModule:
-    """``algo``'s loss on HalfCheetah's sizes, ours or TorchRL's (``impl``): the one place the
-    bench names what an algorithm needs (its actor, its loss class, its papers' settings)."""
+    """``algo``'s loss on HalfCheetah's sizes with its default settings, ours or TorchRL's
+    (``impl``) over the same networks, both with the papers' squared error."""
     # "torchrl-sota" is TorchRL's loss stepped as TorchRL's sota-implementations step it (Adam
     # without ``fused``, TorchRL's ``SoftUpdate``); "torchrl" is TorchRL's loss through our
     # learner (fused Adam, foreach soft update), loss against loss.
-    torchrl_losses = {"sac": trl.SACLoss, "td3": trl.TD3Loss, "ddpg": trl.DDPGLoss}
+    algorithm = ALGORITHMS[algo]
+    a = dataclasses.replace(algorithm.node(), width=width, loss_function="l2")
     spec = Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
-    make_actor = make_tanh_normal_actor if ALGORITHMS[algo].stochastic else make_deterministic_actor
-    kwargs = {"gamma": 0.99, "action_spec": spec, "loss_function": "l2"}  # the papers' MSE, on both sides
-    if not impl.startswith("torchrl"):
-        kwargs.update(ALGORITHMS[algo].paper_settings, **({"policy_delay": 2} if algo == "td3" else {}))
-    cls = torchrl_losses[algo] if impl.startswith("torchrl") else ALGORITHMS[algo].loss_class()
-    return build_loss(cls, make_actor(OBS_DIM, spec, width), make_qvalue(OBS_DIM, ACT_DIM, width), **kwargs)
+    actor, qvalue, value = algorithm.networks(a, EnvInfo("HalfCheetah-v5", OBS_DIM, spec, 1000))
+    torchrl = impl.startswith("torchrl")
+    kwargs = {"action_spec": spec, **algorithm.loss_kwargs(a), **({} if torchrl else algorithm.paper_settings)}
+    return build_loss(algorithm.loss_class(torchrl), actor, qvalue, value, **kwargs)
 
 
 def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.device, width: int = 256) -> Learner:
