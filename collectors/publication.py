@@ -25,8 +25,8 @@ class WeightPublisher:
 
     Args:
         actor_params: the learner's live actor parameters (``loss.actor_network_params``).
-        policy: the CPU exploration policy the workers run (``module[0]`` is its actor); it is
-            loaded with the current weights here, and never shares memory with the learner.
+        policy: the CPU exploration policy the workers run (``module[0]`` is its actor), a copy
+            that shares no memory with the learner; it is loaded with the current weights here.
         version: publications so far, a resumed run's count.
     """
 

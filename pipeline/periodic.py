@@ -27,7 +27,8 @@ from pipeline.video import TENSORBOARD_EVERY, TENSORBOARD_FRAMES, TENSORBOARD_SI
 
 
 class Every:
-    """Work due each time ``period`` frames have come since it last ran, at ``Progress``'s ``mark``."""
+    """Work due each time ``period`` frames have come since it last ran; the ``Progress`` field
+    ``mark`` holds when that was."""
 
     mark = ""
 
