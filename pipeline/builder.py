@@ -11,6 +11,7 @@ from torchrl.objectives import LossModule
 
 from collectors.envs import EnvInfo
 from collectors.guard import described
+from collectors.publication import load_actor
 from losses import make_value
 from pipeline.algos import ALGORITHMS
 from pipeline.config import ConfigError, TrainConfig, load_loss_class
@@ -66,7 +67,10 @@ def make_learner(cfg: TrainConfig, loss: LossModule) -> Learner:
 
 
 def make_worker_policy(cfg: TrainConfig, info: EnvInfo, learner: Learner) -> TensorDictModuleBase:
-    """The exploration policy the workers run: a CPU copy of the actor, never the live one."""
+    """The exploration policy the workers run: a CPU copy of the actor, never the live one,
+    loaded with the learner's current weights (a deep copy of a module on a GPU may not hold
+    them: the loss trains its own parameters)."""
     actor = copy.deepcopy(learner.loss.actor_network)
-    template = ALGORITHMS[cfg.algo.name].exploration(actor, info.action_spec, cfg.algo)
-    return template.cpu()  # the actor is a copy already: its weights, not the live ones
+    template = ALGORITHMS[cfg.algo.name].exploration(actor, info.action_spec, cfg.algo).cpu()
+    load_actor(actor, learner.loss.actor_network_params)  # moved to the CPU with the template
+    return template

@@ -287,3 +287,52 @@ def test_a_run_that_cannot_start_stops_the_grid_in_one_line(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("offpolicy learning: error: ") and "run_dir: cannot write" in err[-1], err
+
+
+def test_the_sb3_peer_takes_the_settings_of_offpolicy_s_run():
+    """SB3's SAC gets what offpolicy's run of the same (env, seed) would use, the env's preset
+    included; a setting it has no counterpart for is refused, naming it."""
+    from pipeline.bench.sb3_peer import PeerError, spec
+    from pipeline.config import compose
+
+    hopper = spec(compose(["env=Hopper-v5", "seed=2", "total_frames=100000", "init_random_frames=10000"]))
+    assert hopper["env"] == "Hopper-v5" and hopper["seed"] == hopper["sac"]["seed"] == 2 and hopper["frames"] == 100_000
+    assert hopper["sac"]["learning_rate"] == 1e-3 and hopper["sac"]["ent_coef"] == 0.2  # the preset's
+    assert hopper["sac"]["learning_starts"] == 10_000 and hopper["sac"]["batch_size"] == 256
+    assert hopper["sac"]["policy_kwargs"] == {"net_arch": [256, 256], "n_critics": 2}
+    default = spec(compose(["algo.target_entropy=-2", "algo.width=64", "algo.depth=3"]))
+    assert default["sac"]["ent_coef"] == "auto_1.0" and default["sac"]["target_entropy"] == -2
+    assert default["sac"]["policy_kwargs"]["net_arch"] == [64, 64, 64]
+    for overrides, culprit in ((["algo=td3"], "algo=td3"), (["replay.n_step=3"], "replay.n_step"),
+                               (["replay.prioritized=true"], "replay.prioritized"), (["utd_ratio=0.5"], "utd_ratio")):
+        with pytest.raises(PeerError, match=re.escape(culprit)):
+            spec(compose(overrides))
+
+
+def test_the_peer_refuses_an_algo_it_has_no_counterpart_for_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["learning", "--peer", "sb3", "--envs", "Pendulum-v1", "--algos", "td3", "--out", str(tmp_path)])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "algo=td3" in err and "SAC only" in err, err
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_the_sb3_peer_trains_a_grid_that_compare_lays_beside_offpolicy_s(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    common = ["--envs", "Pendulum-v1", "--algos", "sac", "--seeds", "0", "--frames", "800"]
+    settings = ["eval_every=400", "eval_episodes=2", "init_random_frames=300", *FAST[:1]]
+    assert main(["learning", *common, "--peer", "sb3", "--out", str(tmp_path / "sb3"), *settings]) == 0
+    summary = json.loads((tmp_path / "sb3" / "Pendulum-v1" / "sac-seed0" / "summary.json").read_text())
+    assert summary["frames"] == 800 and summary["updates"] == 500 and summary["library"] == "stable-baselines3"
+    curve = json.loads((tmp_path / "sb3" / "Pendulum-v1" / "sac-seed0" / "eval_curve.json").read_text())
+    assert [p[0] for p in curve] == [400, 800] and curve[0][2] < curve[1][2]
+    assert main(["learning", *common, "--out", str(tmp_path / "sb3"), "--peer", "sb3", *settings[:-1], "algo.width=32"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    assert main(["learning", *common, "--out", str(tmp_path / "offpolicy"), *settings, *FAST[1:]]) == 0
+    assert main(["learning", "--envs", "Pendulum-v1", "--out", str(tmp_path / "cmp"),
+                 "--compare", f"{tmp_path / 'sb3'},{tmp_path / 'offpolicy'}"]) == 0
+    table = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "| Pendulum-v1 | sac | sb3 | 1 |" in table and "| Pendulum-v1 | sac | offpolicy | 1 |" in table
+    assert (tmp_path / "cmp" / "compare-Pendulum-v1.png").is_file()

@@ -28,6 +28,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from collectors.envs import EnvError, inspect_env
 from pipeline.algos import BENCHMARKED
 from pipeline.arguments import Parser
+from pipeline.bench import sb3_peer
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose, saved_imports
 from pipeline.signals import StopSignals
 
@@ -57,13 +58,16 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--grid", default="learning",
                         help="the grid file: a name in configs/ (learning, mujoco-suite) or a path to a YAML file")
     parser.add_argument("--envs", default="", help="comma-separated; default: every env of the grid file")
-    parser.add_argument("--algos", default=",".join(BENCHMARKED))
+    parser.add_argument("--algos", default="", help=f"comma-separated; default: {','.join(BENCHMARKED)} (with --peer, those it runs)")
     parser.add_argument("--seeds", type=_seeds, default=None, help="comma-separated; default: the file's seeds (an env's own, if it has them)")
     parser.add_argument("--frames", type=int, default=0, help="override every env's frame budget (a quick look)")
     parser.add_argument("--out", default="runs/learning")
     parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
     parser.add_argument("--compare", default="", help="comma-separated grid folders (the same envs and seeds, other "
                         "settings): their results side by side in OUT/compare.md and OUT/compare-<env>.png")
+    parser.add_argument("--peer", default="", choices=["", "sb3"],
+                        help="train the grid's SAC runs with Stable-Baselines3 instead (pipeline/bench/sb3_peer.py: the "
+                        "same env version, seeds, settings and evaluation); --compare lays its OUT beside offpolicy's")
     parser.add_argument("overrides", nargs="*", help="key=value passed to every run")
     args = parser.parse_args(argv)
     grid_path = Path(args.grid) if args.grid.endswith((".yaml", ".yml")) else CONFIG_DIR / f"{args.grid}.yaml"
@@ -78,7 +82,7 @@ def _main(argv: list[str]) -> int:
     unknown = [e for e in envs if e not in grid["envs"]]
     if unknown:
         parser.error(f"--envs {unknown} not in {grid_path.name}")
-    algos = args.algos.split(",")
+    algos = args.algos.split(",") if args.algos else list(sb3_peer.algos() if args.peer else BENCHMARKED)
     if set(algos) - set(BENCHMARKED):
         parser.error(f"--algos: unknown algo {sorted(set(algos) - set(BENCHMARKED))[0]!r}; accepted: {', '.join(BENCHMARKED)}")
     def seeds_of(env: str) -> list[int]:
@@ -96,9 +100,11 @@ def _main(argv: list[str]) -> int:
             for algo in algos:
                 spec = grid["envs"][env]
                 try:
-                    _config(env, algo, seeds_of(env)[0], args.frames or spec["frames"], out,
-                            _overrides(spec, algo, args.overrides))
-                except ConfigError as err:
+                    cfg = _config(env, algo, seeds_of(env)[0], args.frames or spec["frames"], out,
+                                  _overrides(spec, algo, args.overrides))
+                    if args.peer:
+                        sb3_peer.spec(cfg)
+                except (ConfigError, sb3_peer.PeerError) as err:
                     parser.error(f"{env}, algo={algo}: {err}")
     results = []
     for env in envs:
@@ -110,9 +116,12 @@ def _main(argv: list[str]) -> int:
                 overrides = _overrides(spec, algo, args.overrides)
                 if not args.report_only:
                     cfg = _config(env, algo, seed, frames, run_dir, overrides)
-                    _check_same_setup(run_dir, cfg)
+                    if args.peer and not sb3_peer.same_settings(run_dir, sb3_peer.spec(cfg)):
+                        raise GridError(f"{run_dir} was trained with other settings; delete it or pass another --out")
+                    if not args.peer:
+                        _check_same_setup(run_dir, cfg)
                 if not args.report_only and not _finished(run_dir, frames):
-                    code = _train(run_dir, frames, cfg)
+                    code = sb3_peer.run(run_dir, sb3_peer.spec(cfg)) if args.peer else _train(run_dir, frames, cfg)
                     if code in INTERRUPTED:
                         log.warning("learning benchmark stopped at %s (exit %d); run it again to continue", run_dir, code)
                         return code
@@ -246,9 +255,11 @@ def _check_same_setup(run_dir: Path, cfg: TrainConfig) -> None:
         ) from None
     saved = dict(_leaves(OmegaConf.to_container(saved)))
     wanted = dict(_leaves(OmegaConf.to_container(OmegaConf.structured(cfg))))
+    # an algo.* field only the saved config has belongs to another algorithm: never read (compose drops it)
     differ = sorted(
         key for key in wanted.keys() | saved.keys()
         if not any(key == name or key.startswith(name + ".") for name in _NOT_SETUP) and saved.get(key) != wanted.get(key)
+        and not (key.startswith("algo.") and key not in wanted)
     )
     if differ:
         raise GridError(f"{run_dir} was trained with other settings ({', '.join(differ)}); delete it or pass another --out")
@@ -397,15 +408,21 @@ def compare(folders: list[Path], envs: list[str], out: Path) -> int:
                 raise ValueError("a row without its algo, final return or curve")
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise GridError(f"--compare: {folder / 'results.json'} does not read ({err})") from None
-    rows = ["| env | algo | grid | seeds | final return, mean ± std | per seed |", "|---|---|---|---|---|---|"]
+    rows = ["| env | algo | grid | seeds | final return, mean ± std | per seed | mean over seeds at the last common "
+            "step | minutes a run |", "|---|---|---|---|---|---|---|---|"]
     for env in envs:
         for algo in BENCHMARKED:
             for name, results in grids.items():
-                finals = [r["final_return"] for r in results if (r["env"], r["algo"]) == (env, algo)]
-                if finals:
+                runs = [r for r in results if (r["env"], r["algo"]) == (env, algo)]
+                if runs:
+                    finals = [r["final_return"] for r in runs]
                     std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+                    steps, per_seed = seed_curves([_returns(r) for r in runs])
+                    walls = [r["wall_time_s"] for r in runs if isinstance(r.get("wall_time_s"), (int, float))]
+                    minutes = f"{statistics.fmean(walls) / 60:.1f}" if walls else "–"
                     rows.append(f"| {env} | {algo} | {name} | {len(finals)} | {statistics.fmean(finals):.0f} ± {std:.0f} | "
-                                f"{', '.join(f'{f:.0f}' for f in finals)} |")
+                                f"{', '.join(f'{f:.0f}' for f in finals)} | {per_seed[:, -1].mean():.0f} at {steps[-1]} "
+                                f"| {minutes} |")
         _plot_grids(env, {name: [r for r in results if r["env"] == env] for name, results in grids.items()},
                     out / f"compare-{env}.png")
     out.mkdir(parents=True, exist_ok=True)
@@ -419,18 +436,27 @@ def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
     algos = [a for a in BENCHMARKED if any(r["algo"] == a for results in grids.values() for r in results)]
     if plt is None or not algos:
         return
-    fig, axes = plt.subplots(1, len(algos), figsize=(4.5 * len(algos), 3.6), squeeze=False)
-    for ax, algo in zip(axes[0], algos):
+    fig, axes = plt.subplots(2, len(algos), figsize=(4.5 * len(algos), 7.2), squeeze=False)
+    for ax, ax_time, algo in zip(axes[0], axes[1], algos):
         for name, results in grids.items():
-            curves = [_returns(r) for r in results if r["algo"] == algo]
-            if curves:
-                steps, per_seed = seed_curves(curves)
-                (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({_seed_count(len(curves))})")
+            runs = [r for r in results if r["algo"] == algo]
+            if runs:
+                steps, per_seed = seed_curves([_returns(r) for r in runs])
+                (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({_seed_count(len(runs))})")
                 ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.15)
+                for i, r in enumerate(runs):  # each seed over its own wall-clock time
+                    timed = [(p[2] / 60, p[1]) for p in r["curve"] if len(p) == 3 and p[2] is not None]
+                    if timed:
+                        ax_time.plot(*zip(*timed), color=line.get_color(), linewidth=0.9, alpha=0.8,
+                                     label=f"{name}, each seed" if i == 0 else None)
         ax.set_title(f"{env}, {algo}")
         _frames_axis(ax)
         ax.legend(fontsize=8)
+        ax_time.set_xlabel("minutes, this machine")
+        if ax_time.lines:
+            ax_time.legend(fontsize=8)
     axes[0][0].set_ylabel("deterministic evaluation return")
+    axes[1][0].set_ylabel("deterministic evaluation return")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
