@@ -18,7 +18,8 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.data.utils import torch_to_numpy_dtype_dict
 from torchrl.envs import EnvBase, GymWrapper, InitTracker, TransformedEnv
 
-from collectors.guard import EnvGuard, VectorEnvGuard, described, die_with_parent
+from collectors.errors import described
+from collectors.guard import EnvGuard, VectorEnvGuard, die_with_parent
 from collectors.mujoco_log import gym_make
 
 

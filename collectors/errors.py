@@ -1,5 +1,6 @@
-"""The errors both sides raise and catch: the workers' (``collectors/``) and the learner's
-(``pipeline/``). They live here so that ``collectors/`` imports nothing from ``pipeline/``."""
+"""The errors both sides raise and catch, the workers' (``collectors/``) and the learner's
+(``pipeline/``), and their one-line form. They live here so that ``collectors/`` imports nothing
+from ``pipeline/``."""
 
 from __future__ import annotations
 
@@ -14,3 +15,8 @@ class WriteLockLost(RuntimeError):
     def __init__(self, message: str, pid: int):
         super().__init__(message)
         self.pid = pid
+
+
+def described(err: BaseException) -> str:
+    """``Type: first line of the message``: an exception in a one-line error."""
+    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0]}"

@@ -161,11 +161,6 @@ class VectorEnvGuard(gym.vector.VectorWrapper):
                 guard._reject(action)
 
 
-def described(err: BaseException) -> str:
-    """``Type: first line of the message``: an exception in a one-line error."""
-    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0]}"
-
-
 def read_faults(fault_dir: Path, worker: int) -> list[dict]:
     """The faults a worker reported (one per crashed process), oldest first, removed once read."""
     faults = []

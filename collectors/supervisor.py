@@ -16,7 +16,8 @@ from pathlib import Path
 
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from collectors.guard import FATAL, described, read_faults
+from collectors.errors import described
+from collectors.guard import FATAL, read_faults
 
 
 class WorkerFailure(RuntimeError):

@@ -75,7 +75,7 @@ def start_workers(
 
         return RayWorkers(env_id, policy, replay_buffer, gate, shape, batch_timeout=batch_timeout,
                           cpus_per_worker=cpus_per_worker)
-    from collectors.factory import ProcessWorkers, make_collector
+    from collectors.processes import ProcessWorkers, make_collector
     from collectors.supervisor import started
 
     collector = started(

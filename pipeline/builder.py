@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives import LossModule
 
 from collectors.envs import EnvInfo
-from collectors.guard import described
+from collectors.errors import described
 from collectors.publication import load_actor
 from losses import make_value
 from pipeline.algos import ALGORITHMS

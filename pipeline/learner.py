@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule, SoftUpdate, ValueEstimators
 
-from collectors.guard import described
+from collectors.errors import described
 from pipeline.config import ConfigError
 
 log = logging.getLogger(__name__)

@@ -34,7 +34,7 @@ from torchrl.record.loggers import TensorboardLogger
 from tqdm import tqdm
 
 from collectors.envs import CollectionShape, EnvInfo, Render, inspect_env, make_env
-from collectors.factory import most_workers, startup_estimate_s
+from collectors.processes import most_workers, startup_estimate_s
 from collectors.publication import WeightPublisher, policy_lag
 from collectors.rate_limiter import RateLimiter
 from collectors.replay import BatchesAhead, WriteLockLost, anneal_beta, episode_returns, make_replay_buffer, written_since

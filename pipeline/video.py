@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from collectors.envs import Render
-from collectors.guard import described
+from collectors.errors import described
 
 #: What each part of the ``video`` extra is for.
 VIDEO_EXTRA = {"imageio": "MP4 files", "imageio_ffmpeg": "MP4 files", "PIL": "the return burned in",

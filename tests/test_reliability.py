@@ -204,7 +204,7 @@ def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_pat
     """Worker 0, SIGSTOPped mid-write, holds the buffer's write lock; worker 1's extend gives up
     after collector.timeout_s and exits. The failure names worker 0, not TorchRL's ValueError
     on closing worker 1, and the restart then kills worker 0."""
-    from collectors.factory import ProcessWorkers
+    from collectors.processes import ProcessWorkers
     from collectors.supervisor import WorkerFailure
 
     context = multiprocessing.get_context("spawn")

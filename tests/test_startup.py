@@ -10,7 +10,7 @@ import psutil
 import pytest
 import torch
 
-from collectors.factory import SHUTDOWN_S
+from collectors.processes import SHUTDOWN_S
 from collectors.warm import PRELOAD, start_method, wait_ready, warm_up
 from pipeline.checkpoint import Checkpointer, read_leaf
 from helpers import children, launch, run, stderr_of, summary_of

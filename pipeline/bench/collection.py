@@ -79,7 +79,7 @@ def bench_collection(
     what the pipeline's own overhead costs, and ``worker_cpu_share`` how much CPU the workers got.
     """
     from collectors.envs import CollectionShape
-    from collectors.factory import make_collector, shutdown_collector
+    from collectors.processes import make_collector, shutdown_collector
     from collectors.rate_limiter import InsertGate
     from collectors.replay import make_replay_buffer
     from pipeline.builder import make_learner, make_loss, make_worker_policy

@@ -64,7 +64,7 @@ def bench_ready(env_id: str, workers: int, start: str) -> dict:
     constructor) to every one reporting ready, and to the first batch; the fork server already
     running, as it is by then in a run (it starts with the command)."""
     from collectors.envs import CollectionShape
-    from collectors.factory import make_collector, shutdown_collector
+    from collectors.processes import make_collector, shutdown_collector
     from collectors.replay import make_replay_buffer
     from collectors.supervisor import started
     from collectors.warm import wait_ready, warm_up
