@@ -2,7 +2,7 @@
 them, the learner drives them and extends its own replay buffer with what they return.
 
 TorchRL 0.14.1's ``RayCollector`` falls short in three ways, so only its actors
-are used and the loop over them is ours:
+are used and the loop over them is offpolicy's:
 
 - its iterators loop ``while collected_frames < total_frames``: with ``total_frames=-1`` (an
   endless collector, which a rate-limited learner needs) they hand out one batch per actor and

@@ -141,7 +141,7 @@ class SACLoss(FastPath, TorchRLSACLoss):
         if self._head is not None:
             kwargs = self.actor_network.module[1].distribution_kwargs
             # TanhNormal's own defaults where the actor gives no bounds; not in the state_dict, so
-            # that a checkpoint of ours loads into TorchRL's SACLoss, and back
+            # that an offpolicy checkpoint loads into TorchRL's SACLoss, and back
             for name, key, default in (("_tanh_low", "low", -1.0), ("_tanh_high", "high", 1.0)):
                 bound = torch.as_tensor(kwargs.get(key, default), dtype=torch.get_default_dtype())
                 self.register_buffer(name, bound.clone().to(self.log_alpha.device), persistent=False)

@@ -36,7 +36,7 @@ MANIFEST = "MANIFEST.json"
 FORMAT = 1
 BUFFER_META = "buffer/buffer.json"
 STATE = "state.pt"
-#: The dtypes a buffer leaf may have on disk; anything else is not ours.
+#: The dtypes a buffer leaf may have on disk; anything else was not written by offpolicy.
 DTYPES = {str(d).removeprefix("torch."): d for d in (
     torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.bool,
     torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,

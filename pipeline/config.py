@@ -509,7 +509,7 @@ def _deterministic(cls: type) -> bool:
     actor's mode while the workers explore by sampling it."""
     import torchrl.objectives as trl
 
-    return issubclass(cls, (trl.DDPGLoss, trl.TD3Loss, trl.TD3BCLoss))  # ours subclass TorchRL's
+    return issubclass(cls, (trl.DDPGLoss, trl.TD3Loss, trl.TD3BCLoss))  # offpolicy's subclass TorchRL's
 
 
 def _on_cuda(device: str) -> bool:

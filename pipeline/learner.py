@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def build_loss(cls: type[LossModule], actor, qvalue, value=None, **kwargs) -> LossModule:
-    """Construct a loss class from the actor and critic(s), TorchRL's or ours.
+    """Construct a loss class from the actor and critic(s), TorchRL's or offpolicy's.
 
     The discount goes through ``make_value_estimator(TD0, gamma=...)``, as TorchRL's losses take
     it. Arguments the class does not accept are dropped (a subclass that forwards ``**kwargs``
@@ -73,7 +73,7 @@ class Learner:
     by Adam. Targets move when the actor moved: every step for SAC, every ``policy_delay`` for TD3.
 
     Args:
-        loss: any TorchRL ``LossModule`` returning ``loss_*`` terms, ours or TorchRL's.
+        loss: any TorchRL ``LossModule`` returning ``loss_*`` terms, offpolicy's or TorchRL's.
         lr: Adam's learning rate, for every parameter.
         tau: the soft target update's θ⁻ ← (1 − τ) θ⁻ + τ θ.
         device: where the loss and its batches live.

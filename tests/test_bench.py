@@ -69,7 +69,7 @@ def test_quick_bench_writes_every_part(tmp_path):
     assert floor["us_per_step"] > 0 and floor["default_efficiency"] < floor["ceiling"] < 1, "a ceiling the workers pass is no ceiling"
     assert floor["us_per_step_without_traj_ids"] > 0 and floor["default_efficiency"] < floor["ceiling_without_traj_ids"] < 1
     assert floor["default_efficiency"] < floor["ceiling_with_policy"] < floor["ceiling_with_mlp"] < floor["ceiling_without_traj_ids"]
-    assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("ours", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
+    assert {(r["impl"], r["algo"]) for r in report["learner"]} == {("offpolicy", "sac"), ("torchrl", "sac"), ("torchrl-sota", "sac")}
     assert [(f["algo"], f["batch_size"]) for f in report["matmul_floor"]] == [("sac", 256)]
     e2e = report["end_to_end"]
     assert e2e["updates_per_s"] > 0 and e2e["weight_push_ms_median"] > 0 and e2e["utd_ratio"] > 0.9

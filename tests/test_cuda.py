@@ -49,7 +49,7 @@ def _weights(loss) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in named if v.is_floating_point()}
 
 
-@pytest.mark.parametrize("impl", ["ours", "torchrl"])
+@pytest.mark.parametrize("impl", ["offpolicy", "torchrl"])
 def test_ddpg_update_on_cuda_matches_the_cpu(impl):
     """DDPG draws no noise in its update: the same weights and batch give the same step."""
     torch.manual_seed(0)
@@ -59,7 +59,7 @@ def test_ddpg_update_on_cuda_matches_the_cpu(impl):
     batch = synthetic_batch(256, torch.device("cpu"))
     for _ in range(3):
         out_cpu, out_gpu = cpu.update(batch), gpu.update(batch)  # the CPU batch moves to the GPU
-    assert {k for k in out_cpu.keys() if k.startswith("loss_")} == {"loss_actor", "loss_value"}  # TorchRL's names, ours too
+    assert {k for k in out_cpu.keys() if k.startswith("loss_")} == {"loss_actor", "loss_value"}  # TorchRL's names, offpolicy's too
     for key in [k for k in out_cpu.keys() if k.startswith("loss_")]:
         torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-3, atol=1e-4)
     for p_cpu, p_gpu in zip(cpu.loss.parameters(), gpu.loss.parameters()):
@@ -70,8 +70,8 @@ def test_ddpg_update_on_cuda_matches_the_cpu(impl):
 @pytest.mark.parametrize(
     "algo, impl, compiled",
     # One compiled loss: a cold Inductor compilation takes tens of seconds.
-    [("sac", "ours", False), ("sac", "torchrl", False), ("td3", "ours", False), ("td3", "torchrl", False),
-     ("sac", "ours", True)],
+    [("sac", "offpolicy", False), ("sac", "torchrl", False), ("td3", "offpolicy", False), ("td3", "torchrl", False),
+     ("sac", "offpolicy", True)],
 )
 def test_updates_on_cuda_move_every_network(algo, impl, compiled):
     learner = make_bench_learner(algo, impl, compiled, CUDA)
@@ -94,8 +94,8 @@ def test_cuda_graph_updates_take_the_compiled_steps():
 
     counters.clear()
     torch.manual_seed(0)
-    compiled = make_bench_learner("ddpg", "ours", True, CUDA)
-    graphs = make_bench_learner("ddpg", "ours-cudagraphs", True, CUDA)
+    compiled = make_bench_learner("ddpg", "offpolicy", True, CUDA)
+    graphs = make_bench_learner("ddpg", "offpolicy-cudagraphs", True, CUDA)
     graphs.loss.load_state_dict(compiled.loss.state_dict())
     batch = synthetic_batch(256, torch.device("cpu"))
     seen = []
@@ -120,7 +120,7 @@ def test_training_with_cuda_graphs_and_its_evaluation(tmp_path):
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
 def test_an_update_never_waits_for_the_gpu(algo):
     """No ``.item()`` or other host sync inside an update: the GPU runs ahead of Python."""
-    learner = make_bench_learner(algo, "ours", False, CUDA)
+    learner = make_bench_learner(algo, "offpolicy", False, CUDA)
     batch = synthetic_batch(256, CUDA)  # as ``BatchesAhead`` hands it over on a GPU
     learner.update(batch)  # the first one checks the loss terms' isolation, once
     torch.cuda.synchronize()
@@ -177,15 +177,15 @@ def test_bench_has_cuda_rows(tmp_path):
     out = tmp_path / "bench.json"
     assert bench_main(["--quick", "--parts", "learner", "--algos", "sac", "--json", str(out)]) == 0
     rows = {(r["impl"], r["device"]): r["updates_per_s"] for r in json.loads(out.read_text())["learner"]}
-    assert {("ours", "cuda"), ("torchrl", "cuda"), ("ours", "cpu")} <= set(rows)
+    assert {("offpolicy", "cuda"), ("torchrl", "cuda"), ("offpolicy", "cpu")} <= set(rows)
     assert all(rate > 0 for rate in rows.values())
 
 
 @pytest.mark.slow
 def test_full_bench_has_cuda_graph_rows(tmp_path):
-    """The full learner part on a GPU adds ours compiled with CUDA graphs (LeanRL's 725 SAC
+    """The full learner part on a GPU adds offpolicy compiled with CUDA graphs (LeanRL's 725 SAC
     updates/s on an H100 is the figure to beat)."""
     out = tmp_path / "bench.json"
     assert bench_main(["--parts", "learner", "--algos", "sac", "--batch-sizes", "256", "--json", str(out)]) == 0
     rows = {(r["impl"], r["compiled"], r["device"]): r["updates_per_s"] for r in json.loads(out.read_text())["learner"]}
-    assert rows[("ours-cudagraphs", True, "cuda")] > 0 and ("ours-cudagraphs", True, "cpu") not in rows
+    assert rows[("offpolicy-cudagraphs", True, "cuda")] > 0 and ("offpolicy-cudagraphs", True, "cpu") not in rows

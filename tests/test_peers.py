@@ -1,5 +1,5 @@
 """``offpolicy bench --parts peers``: each peer measured or skipped with its reason, and the
-ratio of ours to each."""
+ratio of offpolicy to each."""
 
 from __future__ import annotations
 
@@ -36,46 +36,46 @@ def test_a_peer_is_timed_and_leaves_no_log_folder(library, module, tmp_path, mon
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")]  # the logger's folder name
 
 
-def test_the_table_gives_ours_over_each_peer_and_no_verdict():
+def test_the_table_gives_offpolicy_over_each_peer_and_no_verdict():
     report = peers.combine_rounds("HalfCheetah-v5", [{
-        "ours": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
+        "offpolicy": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
         "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}])
     table = peers.markdown(report)
-    assert "| | updates/s | ours ÷ it |" in table
-    assert "| ours, defaults (1 × 16 envs, compile=true) | 120.0 | – |" in table
+    assert "| | updates/s | offpolicy ÷ it |" in table
+    assert "| offpolicy, defaults (1 × 16 envs, compile=true) | 120.0 | – |" in table
     assert "| SBX (JAX) | 100.0 | 1.20× |" in table
     assert "| Stable-Baselines3 | 50.0 | 2.40× |" in table
     assert "| TorchRL sota-implementations/sac/sac.py | skipped: no folder | – |" in table
-    assert report["sbx"]["ours_over_it"] == 1.2 and report["sb3"]["ours_over_it"] == 2.4
+    assert report["sbx"]["offpolicy_over_it"] == 1.2 and report["sb3"]["offpolicy_over_it"] == 2.4
     assert "target" not in table and "met" not in table
 
 
-def test_rounds_alternate_ours_and_take_the_median_of_each_rounds_ratio(monkeypatch):
+def test_rounds_alternate_offpolicy_and_take_the_median_of_each_rounds_ratio(monkeypatch):
     """The machine slows between rounds: each round's own ratio is the measure, not the ratio of
-    the medians, and ours runs last, then first, so a steady drift favours neither side."""
-    calls, rates = [], {"sbx": iter([100.0, 80.0, 90.0]), "sb3": iter([50.0, 40.0, 45.0]), "ours": iter([120.0, 90.0, 99.0])}
+    the medians, and offpolicy runs last, then first, so a steady drift favours neither side."""
+    calls, rates = [], {"sbx": iter([100.0, 80.0, 90.0]), "sb3": iter([50.0, 40.0, 45.0]), "offpolicy": iter([120.0, 90.0, 99.0])}
     def peer(library, env_id, steps):
         calls.append(library)
         return {"updates_per_s": next(rates[library])}
-    def ours(env_id, frames):
-        calls.append("ours")
-        return {"updates_per_s": next(rates["ours"]), "workers": 1, "envs_per_worker": 16, "compile": True}
+    def offpolicy_run(env_id, frames):
+        calls.append("offpolicy")
+        return {"updates_per_s": next(rates["offpolicy"]), "workers": 1, "envs_per_worker": 16, "compile": True}
     monkeypatch.setattr(peers, "stable_baselines", peer)
-    monkeypatch.setattr(peers, "ours", ours)
+    monkeypatch.setattr(peers, "offpolicy", offpolicy_run)
     report = peers.bench_peers("HalfCheetah-v5", 100, 1000, None, rounds=3)
-    assert [c for c in calls if c in ("ours", "sbx")] == ["sbx", "ours", "ours", "sbx", "sbx", "ours"]
-    assert report["ours"]["updates_per_s"] == 99.0 and report["sbx"]["updates_per_s"] == 90.0
-    assert report["sbx"]["rounds_ours_over_it"] == [1.2, 1.125, 1.1]
-    assert report["sbx"]["ours_over_it"] == 1.125  # the ratio of the medians would say 1.10
-    assert "no --sota-sac folder" in report["torchrl_sota"]["skipped"] and report["torchrl_sota"]["ours_over_it"] is None
+    assert [c for c in calls if c in ("offpolicy", "sbx")] == ["sbx", "offpolicy", "offpolicy", "sbx", "sbx", "offpolicy"]
+    assert report["offpolicy"]["updates_per_s"] == 99.0 and report["sbx"]["updates_per_s"] == 90.0
+    assert report["sbx"]["rounds_offpolicy_over_it"] == [1.2, 1.125, 1.1]
+    assert report["sbx"]["offpolicy_over_it"] == 1.125  # the ratio of the medians would say 1.10
+    assert "no --sota-sac folder" in report["torchrl_sota"]["skipped"] and report["torchrl_sota"]["offpolicy_over_it"] is None
     table = peers.markdown(report)
     assert "3 rounds, medians" in table
     assert "| SBX (JAX) | 90.0 (100.0, 80.0, 90.0) | 1.12× (1.20, 1.12, 1.10) |" in table
 
 
 @pytest.mark.slow
-def test_ours_runs_with_the_defaults_and_says_its_shape():
-    row = peers.ours("Pendulum-v1", 1600)
+def test_offpolicy_runs_with_the_defaults_and_says_its_shape():
+    row = peers.offpolicy("Pendulum-v1", 1600)
     assert row["updates_per_s"] > 0 and row["workers"] >= 1 and row["envs_per_worker"] == 16
     assert row["compile"] is False  # 600 updates: too few to pay for a compilation
 

@@ -96,7 +96,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--env", default="HalfCheetah-v5", help="env of the simulator, collection and end-to-end parts")
     parser.add_argument("--parts", default="simulator,collection,learner,end_to_end",
                         help="comma-separated; also replay (updates/s with uniform and prioritized replay), "
-                             "peers (SB3, SBX, TorchRL's sota SAC and ours with the defaults), "
+                             "peers (SB3, SBX, TorchRL's sota SAC and offpolicy with the defaults), "
                              "under-load (the default job alone and beside busy processes), "
                              "ray (the Ray backend, needs .[ray]), startup (a run's "
                              "start-up, a worker's restart and the shutdown, per start method), compile (the CPU update's "
@@ -122,7 +122,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--peer-steps", type=positive_int, default=2000,
                         help="the peers part: updates each peer is timed over (TorchRL's script: the difference of its two runs)")
     parser.add_argument("--peer-rounds", type=positive_int, default=1,
-                        help="the peers part: rounds of every peer and ours; each ratio is the median of the rounds' own")
+                        help="the peers part: rounds of every peer and offpolicy; each ratio is the median of the rounds' own")
     parser.add_argument("--peer-frames", type=positive_int, default=24_000,
                         help="the peers part: frames of our run with the defaults (its steady rate is between the quarter marks)")
     parser.add_argument("--sota-sac", default=None,

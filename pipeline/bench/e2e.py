@@ -90,7 +90,7 @@ def _end_to_end_line(e2e: dict, sb3: float | None, quick: bool) -> str:
         f"{e2e['weight_push_ms_median']:.1f} ms, p95 {e2e['weight_push_ms_p95']:.1f} ms; "
         f"policy lag {e2e['policy_lag_mean']:.2f} versions; "
         + (f"Stable-Baselines3 SAC {sb3:.1f} steps/s (before and after the runs: "
-           f"{' and '.join(f'{x:.1f}' for x in e2e['sb3_sac_steps_per_s_before_after'])}), ours {e2e['vs_sb3']:.2f}× that "
+           f"{' and '.join(f'{x:.1f}' for x in e2e['sb3_sac_steps_per_s_before_after'])}), offpolicy {e2e['vs_sb3']:.2f}× that "
            f"({e2e['vs_sb3_steady']:.2f}× over the middle half)" if sb3
            else "Stable-Baselines3: full runs only" if quick else "Stable-Baselines3 not installed")
         + (_rounds_line(e2e["rounds"]) if "rounds" in e2e else "")
@@ -127,10 +127,10 @@ def part(args, report: Report) -> None:
     from pipeline.config import compose
 
     def rate(compiled: bool) -> float:
-        key = ("sac", "ours", compiled, 256, str(learner_device()))
-        ours = [r for r in report.records.get("learner", [])
+        key = ("sac", "offpolicy", compiled, 256, str(learner_device()))
+        offpolicy = [r for r in report.records.get("learner", [])
                 if (r["algo"], r["impl"], r["compiled"], r["batch_size"], r["device"]) == key]
-        return ours[0]["updates_per_s"] if ours else float("nan")
+        return offpolicy[0]["updates_per_s"] if offpolicy else float("nan")
 
     # the defaults, as compose chooses them for a run of this length (pipeline/machine.py)
     default_compile = compose([f"env={args.env}", f"total_frames={args.e2e_frames}", "init_random_frames=256"]).compile

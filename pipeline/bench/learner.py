@@ -1,5 +1,5 @@
 """``offpolicy bench --parts learner``: updates/s through the real ``Learner.update`` (loss, one
-backward, fused Adam, SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), ours against
+backward, fused Adam, SoftUpdate) on HalfCheetah-sized data (obs 17, act 6), offpolicy against
 TorchRL's losses, in interleaved rounds (the median round is reported, so that a noisy machine
 biases none); beside it, each algo's matmul floor: its update's matmuls replayed alone, the rate
 no update on this machine's threads can pass.
@@ -53,7 +53,7 @@ def synthetic_batch(batch_size: int, device: torch.device) -> TensorDict:
 
 
 def _bench_loss(algo: str, impl: str, width: int) -> LossModule:
-    """``algo``'s loss on HalfCheetah's sizes with its default settings, ours or TorchRL's
+    """``algo``'s loss on HalfCheetah's sizes with its default settings, offpolicy or TorchRL's
     (``impl``) over the same networks, both with the papers' squared error."""
     # "torchrl-sota" is TorchRL's loss stepped as TorchRL's sota-implementations step it (Adam
     # without ``fused``, TorchRL's ``SoftUpdate``); "torchrl" is TorchRL's loss through our
@@ -68,7 +68,7 @@ def _bench_loss(algo: str, impl: str, width: int) -> LossModule:
 
 
 def make_bench_learner(algo: str, impl: str, compiled: bool, device: torch.device, width: int = 256) -> Learner:
-    graphs = impl == "ours-cudagraphs"  # ours, compiled, its kernels replayed as CUDA graphs
+    graphs = impl == "offpolicy-cudagraphs"  # offpolicy, compiled, its kernels replayed as CUDA graphs
     learner = Learner(_bench_loss(algo, impl, width), lr=3e-4, tau=0.005, device=device, compile=compiled,
                       cuda_graphs=graphs, fused=impl != "torchrl-sota")
     if impl == "torchrl-sota":
@@ -107,7 +107,7 @@ def learner_alone(threads: int, compile: bool = False) -> float:
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return bench_learners([("sac", "ours", compile)], [256], learner_device(), rounds=3)[0].updates_per_s
+        return bench_learners([("sac", "offpolicy", compile)], [256], learner_device(), rounds=3)[0].updates_per_s
     finally:
         torch.set_num_threads(previous)
 
@@ -150,7 +150,7 @@ def matmul_floor(algo: str, batch_size: int, device: torch.device, compiled: boo
     timing the two back to back keeps the machine's drift out of the ratio
     (``docs/performance.md``)."""
     batch = synthetic_batch(batch_size, device)
-    learner = make_bench_learner(algo, "ours", False, device)
+    learner = make_bench_learner(algo, "offpolicy", False, device)
     for _ in range(2):  # past the first batch's checks
         learner.update(batch)
     cycle = getattr(learner.loss, "policy_delay", 1)  # TD3: the actor's term every policy_delay-th update
@@ -163,11 +163,11 @@ def matmul_floor(algo: str, batch_size: int, device: torch.device, compiled: boo
         for func, args, kwargs in recorder.calls:
             func(*args, **kwargs)
 
-    ours = make_bench_learner(algo, "ours", compiled, device) if compiled else learner
+    offpolicy = make_bench_learner(algo, "offpolicy", compiled, device) if compiled else learner
 
     def updates() -> None:
         for _ in range(cycle):
-            ours.update(batch)
+            offpolicy.update(batch)
 
     for _ in range(10 if compiled else 3):  # warm-up (and compilation)
         replay()
@@ -186,7 +186,7 @@ def floor_markdown(floors: list[dict]) -> str:
     rows = ["The update's matmuls alone (forward and backward, replayed as bare ops on this machine's threads), "
             "in rounds interleaved with our learner's:", "",
             "| algo | batch | device | matmuls | GFLOP an update | matmul rate, GFLOP/s | bound, updates/s "
-            "| ours | compiled | of the bound |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "| offpolicy | compiled | of the bound |", "|---|---|---|---|---|---|---|---|---|---|"]
     rows += [f"| {f['algo']} | {f['batch_size']} | {f['device']} | {f['matmuls']:g} | {f['gflop']:.3f} | "
              f"{f['gflop_per_s']:.1f} | {f['bound_updates_per_s']:.1f} | {f['updates_per_s']:.1f} | {f['compiled']} | "
              f"{f['fraction_of_bound']:.0%} |" for f in floors]
@@ -218,12 +218,12 @@ def part(args, report: Report) -> None:
     settle()
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     compiled = [False] if args.quick else [False, True]
-    impls = ("ours", "torchrl", "torchrl-sota")
+    impls = ("offpolicy", "torchrl", "torchrl-sota")
     configs = [(a, impl, c) for a in args.algos for impl in impls for c in compiled if impl != "torchrl-sota" or not c]
     batch_sizes = [256] if args.quick else [256, 1024]
     if args.batch_sizes:
         batch_sizes = args.batch_sizes
-    graphs = [] if args.quick else [(a, "ours-cudagraphs", True) for a in args.algos]
+    graphs = [] if args.quick else [(a, "offpolicy-cudagraphs", True) for a in args.algos]
     for device in devices:
         on_device = configs + (graphs if device.type == "cuda" else [])
         results += bench_learners(on_device, batch_sizes, device, rounds=3 if args.quick else 5)

@@ -1,5 +1,5 @@
 """``offpolicy bench --parts peers``: SAC at UTD 1 by the libraries a speed-minded user would
-pick instead, then ours with its defaults, one after the other on the same machine.
+pick instead, then offpolicy with its defaults, one after the other on the same machine.
 
 Each runs in its own subprocess (its own threads, imports and memory) with the same sizes: B=256,
 256 × 256 actor and critics, one update per env step, learning from the 1,000th frame. Each is
@@ -11,12 +11,12 @@ timed after learning starts, as its loop allows:
   copy with its own defaults: 8 envs in a ParallelEnv): it prints no rate, so it runs twice with
   different lengths, and the rate is the difference of their updates over the difference of
   their wall times (start-up and warm-up cancel).
-- ours: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
+- offpolicy: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
   (between its quarter marks).
 
 A peer that is not installed, or not given, is skipped with its reason. A virtual machine's speed
 drifts by a tenth or more within minutes, which one run after another reads as a ratio: with
-``rounds`` > 1 every peer and ours run once a round, ours last in even rounds and first in odd
+``rounds`` > 1 every peer and offpolicy run once a round, offpolicy last in even rounds and first in odd
 ones, and each ratio is the median of the rounds' own ratios.
 """
 
@@ -100,7 +100,7 @@ def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
     return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()}}
 
 
-def ours(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict:
+def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict:
     """``offpolicy train`` with the defaults (no evaluation): steady updates/s, and the shape the
     defaults chose."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -130,17 +130,17 @@ NAMES = {"sbx": "SBX (JAX)", "sb3": "Stable-Baselines3", "torchrl_sota": "TorchR
 
 
 def bench_peers(env_id: str, steps: int, frames: int, sota_folder: str | None, rounds: int = 1) -> dict:
-    """Every peer and ours, ``rounds`` times; the ratios of ours to each."""
+    """Every peer and offpolicy, ``rounds`` times; the ratios of offpolicy to each."""
     runs = {
         "sb3": lambda: stable_baselines("sb3", env_id, steps),
         "sbx": lambda: stable_baselines("sbx", env_id, steps),
         "torchrl_sota": lambda: torchrl_sota(sota_folder, env_id, steps),
-        "ours": lambda: ours(env_id, frames),
+        "offpolicy": lambda: offpolicy(env_id, frames),
     }
     order = list(runs)
     measured = []
     for r in range(rounds):
-        names = order if r % 2 == 0 else order[-1:] + order[:-1]  # ours first in odd rounds
+        names = order if r % 2 == 0 else order[-1:] + order[:-1]  # offpolicy first in odd rounds
         measured.append({name: runs[name]() for name in names})
     return combine_rounds(env_id, measured)
 
@@ -149,7 +149,7 @@ def combine_rounds(env_id: str, measured: list[dict]) -> dict:
     """One report from the rounds: each row the median of its rates, each ratio the median of the
     rounds' own ratios (a peer skipped in a round leaves that round out)."""
     report = {"env": env_id, "rounds": len(measured)}
-    for name in ("ours", *NAMES):
+    for name in ("offpolicy", *NAMES):
         rows = [m[name] for m in measured]
         timed = [row for row in rows if "updates_per_s" in row]
         if not timed:
@@ -159,11 +159,11 @@ def combine_rounds(env_id: str, measured: list[dict]) -> dict:
         if len(measured) > 1:
             report[name]["rounds_updates_per_s"] = [row.get("updates_per_s") for row in rows]
     for peer in NAMES:
-        ratios = [m["ours"]["updates_per_s"] / m[peer]["updates_per_s"] for m in measured
-                  if m["ours"].get("updates_per_s") and m[peer].get("updates_per_s")]
-        report[peer]["ours_over_it"] = statistics.median(ratios) if ratios else None
+        ratios = [m["offpolicy"]["updates_per_s"] / m[peer]["updates_per_s"] for m in measured
+                  if m["offpolicy"].get("updates_per_s") and m[peer].get("updates_per_s")]
+        report[peer]["offpolicy_over_it"] = statistics.median(ratios) if ratios else None
         if len(measured) > 1:
-            report[peer]["rounds_ours_over_it"] = ratios
+            report[peer]["rounds_offpolicy_over_it"] = ratios
     return report
 
 
@@ -171,16 +171,16 @@ def markdown(report: dict) -> str:
     rounds = report.get("rounds", 1)
     how = "one after the other" if rounds == 1 else f"{rounds} rounds, medians (each round's in brackets)"
     rows = [f"SAC on {report['env']} at UTD 1, B=256, 256 × 256, updates/s after learning starts, {how}:",
-            "", "| | updates/s | ours ÷ it |", "|---|---|---|"]
-    ours_row = report["ours"]
-    shape = (f" ({ours_row['workers']} × {ours_row['envs_per_worker']} envs, compile={str(ours_row['compile']).lower()})"
-             if "workers" in ours_row else "")
-    rows.append(f"| ours, defaults{shape} | {_rate(ours_row)} | – |")
+            "", "| | updates/s | offpolicy ÷ it |", "|---|---|---|"]
+    offpolicy_row = report["offpolicy"]
+    shape = (f" ({offpolicy_row['workers']} × {offpolicy_row['envs_per_worker']} envs, compile={str(offpolicy_row['compile']).lower()})"
+             if "workers" in offpolicy_row else "")
+    rows.append(f"| offpolicy, defaults{shape} | {_rate(offpolicy_row)} | – |")
     for peer, name in NAMES.items():
         r = report[peer]
-        ratio = f"{r['ours_over_it']:.2f}×" if r.get("ours_over_it") else "–"
-        if r.get("rounds_ours_over_it"):
-            ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_ours_over_it"]) + ")"
+        ratio = f"{r['offpolicy_over_it']:.2f}×" if r.get("offpolicy_over_it") else "–"
+        if r.get("rounds_offpolicy_over_it"):
+            ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_offpolicy_over_it"]) + ")"
         rows.append(f"| {name} | {_rate(r)} | {ratio} |")
     return "\n".join(rows)
 
@@ -193,6 +193,6 @@ def _rate(row: dict) -> str:
 
 
 def part(args, report: Report) -> None:
-    """Stable-Baselines3, SBX, TorchRL's sota script and ours, one after the other, in rounds."""
+    """Stable-Baselines3, SBX, TorchRL's sota script and offpolicy, one after the other, in rounds."""
     peers = bench_peers(args.env, args.peer_steps, args.peer_frames, args.sota_sac, args.peer_rounds)
     report.add(markdown(peers), peers=peers)

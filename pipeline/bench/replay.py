@@ -25,7 +25,7 @@ def bench_replay(algo: str, batch_size: int, frames: int = 100_000, rounds: int 
     from collectors.replay import BatchesAhead, make_replay_buffer
 
     cpu = torch.device("cpu")
-    learner = make_bench_learner(algo, "ours", False, cpu)
+    learner = make_bench_learner(algo, "offpolicy", False, cpu)
     rows = synthetic_batch(frames, cpu)
 
     def update(replay_buffer, sample, prioritized: bool) -> None:
