@@ -8,6 +8,7 @@ import importlib.util
 import pytest
 
 from pipeline.bench import peers
+from pipeline.machine import ENVS_PER_WORKER
 
 SOTA = peers.Path(__file__).resolve().parents[2] / "shared" / "anchors" / "torchrl-sota-sac"
 
@@ -39,7 +40,8 @@ def test_a_peer_is_timed_and_leaves_no_log_folder(library, module, tmp_path, mon
 def test_the_table_gives_offpolicy_over_each_peer_and_no_verdict():
     report = peers.combine_rounds("HalfCheetah-v5", [{
         "offpolicy": {"updates_per_s": 120.0, "workers": 1, "envs_per_worker": 16, "compile": True},
-        "sbx": {"updates_per_s": 100.0}, "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}])
+        "sbx": {"updates_per_s": 100.0, "versions": {"sbx-rl": "0.28.0", "jax": "0.10.2"}},
+        "sb3": {"updates_per_s": 50.0}, "torchrl_sota": {"skipped": "no folder"}}])
     table = peers.markdown(report)
     assert "| | updates/s | offpolicy ÷ it |" in table
     assert "| offpolicy, defaults (1 × 16 envs, compile=true) | 120.0 | – |" in table
@@ -48,6 +50,7 @@ def test_the_table_gives_offpolicy_over_each_peer_and_no_verdict():
     assert "| TorchRL sota-implementations/sac/sac.py | skipped: no folder | – |" in table
     assert report["sbx"]["offpolicy_over_it"] == 1.2 and report["sb3"]["offpolicy_over_it"] == 2.4
     assert "target" not in table and "met" not in table
+    assert table.endswith("Versions: SBX (JAX): sbx-rl 0.28.0, jax 0.10.2")  # each peer's, beside its figure
 
 
 def test_rounds_alternate_offpolicy_and_take_the_median_of_each_rounds_ratio(monkeypatch):
@@ -76,7 +79,8 @@ def test_rounds_alternate_offpolicy_and_take_the_median_of_each_rounds_ratio(mon
 @pytest.mark.slow
 def test_offpolicy_runs_with_the_defaults_and_says_its_shape():
     row = peers.offpolicy("Pendulum-v1", 1600)
-    assert row["updates_per_s"] > 0 and row["workers"] >= 1 and row["envs_per_worker"] == 16
+    assert row["updates_per_s"] > 0 and row["workers"] >= 1 and row["envs_per_worker"] == ENVS_PER_WORKER
+    assert set(row["versions"]) == {"offpolicy", "torch", "torchrl"} and row["versions"]["torch"].startswith("2.")
     assert row["compile"] is False  # 600 updates: too few to pay for a compilation
 
 

@@ -60,7 +60,10 @@ model.set_logger(Logger(folder=None, output_formats=[]))
 model.learn(starts + steps // 2)  # random frames, then updates (and SBX's compilation)
 start = time.perf_counter()
 model.learn(steps, reset_num_timesteps=False)
-print(json.dumps({"updates_per_s": steps / (time.perf_counter() - start)}))
+rate = steps / (time.perf_counter() - start)
+from importlib.metadata import version
+packages = ("sbx-rl", "jax", "flax") if library == "sbx" else ("stable-baselines3", "torch")
+print(json.dumps({"updates_per_s": rate, "versions": {p: version(p) for p in packages}}))
 """
 
 
@@ -97,7 +100,8 @@ def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
             # every batch trains, from the one that reaches init_random_frames: one update a frame
             runs[total] = time.perf_counter() - start
     (u1, t1), (u2, t2) = sorted(runs.items())
-    return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()}}
+    return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()},
+            "versions": _versions("torchrl", "torch")}
 
 
 def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict:
@@ -117,7 +121,20 @@ def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict
         saved = OmegaConf.load(run_dir / "config.yaml")
     keys = ("updates_per_s_learning", "learner_threads_used", "policy_lag_mean")
     return {"updates_per_s": summary["updates_per_s_steady"], **{k: summary[k] for k in keys},
-            "workers": saved.collector.workers, "envs_per_worker": saved.collector.envs_per_worker, "compile": saved.compile}
+            "workers": saved.collector.workers, "envs_per_worker": saved.collector.envs_per_worker, "compile": saved.compile,
+            "versions": _versions("offpolicy", "torch", "torchrl")}
+
+
+def _versions(*packages: str) -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = {}
+    for package in packages:
+        try:
+            found[package] = version(package)
+        except PackageNotFoundError:
+            found[package] = None
+    return found
 
 
 def _last_line(text: str) -> str:
@@ -182,7 +199,9 @@ def markdown(report: dict) -> str:
         if r.get("rounds_offpolicy_over_it"):
             ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_offpolicy_over_it"]) + ")"
         rows.append(f"| {name} | {_rate(r)} | {ratio} |")
-    return "\n".join(rows)
+    versions = [f"{name}: " + ", ".join(f"{p} {v}" for p, v in report[key]["versions"].items())
+                for key, name in (("offpolicy", "offpolicy"), *NAMES.items()) if report[key].get("versions")]
+    return "\n".join(rows + (["", "Versions: " + "; ".join(versions)] if versions else []))
 
 
 def _rate(row: dict) -> str:
