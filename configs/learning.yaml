@@ -1,17 +1,15 @@
-# `offpolicy learning`: the learning benchmark's grid, targets and references.
+# `offpolicy learning`: the learning benchmark's grid and references.
 # Each env trains for `frames` with the defaults of configs/ (plus `overrides`, each with its reason),
-# then is evaluated deterministically. Targets: mean over seeds of the final evaluation.
+# then is evaluated deterministically.
 # `algo_overrides` apply to one algo of one env only.
 seeds: [0, 1, 2]
 envs:
   Pendulum-v1:
     frames: 20000
-    targets: {sac: -200, td3: -200, ddpg: -200}
     references: "RL Zoo at 20k frames: SAC -157, TD3 -152, DDPG -152"
     overrides: []
   InvertedPendulum-v5:
     frames: 25000
-    targets: {sac: 1000, td3: 1000, ddpg: 900}
     references: "TD3 paper (Fujimoto 2018): 1000 at 15k-25k frames"
     overrides: []
     algo_overrides:
@@ -24,7 +22,6 @@ envs:
       ddpg: [algo.lr=1e-3]
   HalfCheetah-v5:
     frames: 100000
-    targets: {sac: 5000, td3: 5000, ddpg: null}  # null: report only
     references: "TD3 paper: 5514 at 100k; SAC v2 paper ~11250 at 1M; CleanRL 9635 at 1M (v4)"
     reference_curves: {tianshou_sac: HalfCheetah, td3_paper_td3: HalfCheetah}  # configs/references.json
     overrides:

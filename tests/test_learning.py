@@ -109,7 +109,7 @@ def test_the_mujoco_suite_grid_runs_each_env_at_its_budget_and_seeds(tmp_path, m
                     for env in ("Hopper-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5") for seed in (0, 1, 2)]
 
 
-def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_step(tmp_path):
+def test_the_table_reads_offpolicy_and_the_references_off_the_seed_mean_curves_at_a_step(tmp_path):
     """The references' own measure: the value at that step of each curve of the mean over seeds, theirs
     shifted by their warm-up frames where their steps leave it out, offpolicy's interpolated."""
     from pipeline.bench.learning import markdown_table, reference_at, reference_curves
@@ -117,15 +117,16 @@ def test_the_table_reads_ours_and_the_references_off_the_seed_mean_curves_at_a_s
     tianshou = {int(s): m for s, m, _ in reference_curves()["tianshou_sac"]["curves"]["Hopper"]}
     assert reference_at("tianshou_sac", "Hopper", 110_000) == pytest.approx(tianshou[100_000])  # its 10k warm-up
     assert reference_at("td3_paper_td3", "Hopper", 100_000) == pytest.approx(659.5)
-    spec = {"targets": {"sac": 2000}, "references": "", "overrides": [], "report_at": [100_000],
+    spec = {"references": "", "overrides": [], "report_at": [100_000],
             "reference_curves": {"tianshou_sac": "Hopper"}}
-    results = [{"env": "Hopper-v5", "algo": "sac", "seed": seed, "frames": 120_000, "target": 2000, "final_return": end,
+    results = [{"env": "Hopper-v5", "algo": "sac", "seed": seed, "frames": 120_000, "final_return": end,
                 "wall_time_s": 600.0, "env_frames_per_s": 200.0, "curve": [[90_000, start, 500.0], [110_000, end, 700.0]]}
                for seed, start, end in ((0, 1000.0, 2000.0), (1, 3000.0, 3000.0))]
     table = markdown_table(results, {"envs": {"Hopper-v5": spec}})
     at_step = next(line for line in table.splitlines() if "mean over seeds at the step" in line)
     assert "| 100000 | 2 | 2250 ± 750 (mean over seeds at the step) | 1500, 3000 |" in at_step, at_step
     assert f"Tianshou SAC (v3, 10 seeds) {reference_at('tianshou_sac', 'Hopper', 100_000):.0f}" in at_step
+    assert "target" not in table and "met" not in table  # figures and references; the reader judges
 
 
 def test_seeds_evaluated_at_different_frames_share_one_curve():
@@ -256,7 +257,7 @@ def test_compare_puts_grids_side_by_side(tmp_path, capsys):
     ("seeds: [0]\nenvs:\n  Pendulum-v1: {overrides: []}\n", "envs.Pendulum-v1.frames"),
     ("seeds: [0, 0]\nenvs:\n  Pendulum-v1: {frames: 2000}\n", "seeds"),
     ("envs:\n  Pendulum-v1: {frames: 2000}\n", "seeds"),
-    ("seeds: [0]\nenvs:\n  Pendulum-v1: {frames: 2000, targets: -200}\n", "envs.Pendulum-v1.targets"),
+    ("seeds: [0]\nenvs:\n  Pendulum-v1: {frames: 2000, report_at: 5000}\n", "envs.Pendulum-v1.report_at"),
 ])
 def test_a_bad_grid_file_is_one_line_before_any_run(tmp_path, capsys, monkeypatch, text, culprit):
     import pipeline.training

@@ -1,6 +1,6 @@
 """``offpolicy learning``: train a grid of (env, algo, seed) runs, then tabulate and plot them.
 
-The grid, the frames per env, the targets and the published references are in a grid file:
+The grid, the frames per env and the published references are in a grid file:
 ``configs/learning.yaml`` by default, ``--grid mujoco-suite`` for the MuJoCo suite at 300k and
 1M frames (``configs/<name>.yaml``, or a path). Each run is an ordinary ``offpolicy train`` job under
 ``OUT/<env>/<algo>-seed<seed>``; a run whose summary.json says it finished is not trained
@@ -126,7 +126,7 @@ def _main(argv: list[str]) -> int:
                         log.warning("learning benchmark stopped at %s (exit %d); run it again to continue", run_dir, code)
                         return code
                 if _finished(run_dir, frames):
-                    results.append(_result(run_dir, env, algo, seed, spec["targets"].get(algo)))
+                    results.append(_result(run_dir, env, algo, seed))
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     table = markdown_table(results, grid)
@@ -183,7 +183,7 @@ def _valid_seeds(seeds) -> bool:
 
 
 #: An env entry's optional keys, their kinds and what their absence means.
-_ENV_KEYS = {"overrides": (list, []), "algo_overrides": (dict, {}), "targets": (dict, {}), "references": (str, ""),
+_ENV_KEYS = {"overrides": (list, []), "algo_overrides": (dict, {}), "references": (str, ""),
              "reference_lines": (dict, {}), "reference_curves": (dict, {}), "report_at": (list, [])}
 
 
@@ -292,11 +292,11 @@ def _train(run_dir: Path, frames: int, cfg: TrainConfig) -> int:
         raise GridError(f"{run_dir}: {err}") from None
 
 
-def _result(run_dir: Path, env: str, algo: str, seed: int, target: float | None) -> dict:
+def _result(run_dir: Path, env: str, algo: str, seed: int) -> dict:
     summary = _summary(run_dir)
     curve = eval_curve(run_dir)
     return {
-        "env": env, "algo": algo, "seed": seed, "frames": summary["frames"], "target": target,
+        "env": env, "algo": algo, "seed": seed, "frames": summary["frames"],
         "final_return": summary["eval_return_mean"], "wall_time_s": summary["wall_time_s"],
         "env_frames_per_s": summary["env_frames_per_s"], "resumes": summary.get("resumes", 0), "curve": curve,
     }
@@ -335,11 +335,12 @@ def eval_curve(run_dir: Path) -> list[tuple[int, float, float | None]]:
 
 
 def markdown_table(results: list[dict], grid: dict) -> str:
-    """One row per (env, algo): mean ± std over seeds of the final return, against the target."""
+    """One row per (env, algo): mean ± std over seeds of the final return, beside the published
+    curves at the same step."""
     rows = [
-        "| env | algo | frames | seeds | final return, mean ± std | per seed | published, at that step | target | met "
+        "| env | algo | frames | seeds | final return, mean ± std | per seed | published, at that step "
         "| wall time per run | frames/s | resumed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = sorted({(r["env"], r["algo"]) for r in results}, key=lambda k: (list(grid["envs"]).index(k[0]), BENCHMARKED.index(k[1])))
     for env, algo in keys:
@@ -347,14 +348,12 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         finals = [r["final_return"] for r in runs]
         mean = statistics.fmean(finals)
         std = statistics.pstdev(finals) if len(finals) > 1 else 0.0
-        target = runs[0]["target"]
-        met = "report" if target is None else ("yes" if mean >= target else "no")
         wall = statistics.fmean(r["wall_time_s"] for r in runs)
         rate = statistics.fmean(r["frames"] / r["wall_time_s"] for r in runs)  # every session of each run
         resumed = sum(1 for r in runs if r.get("resumes"))
         rows.append(
             f"| {env} | {algo} | {runs[0]['frames']} | {len(runs)} | {mean:.0f} ± {std:.0f} | "
-            f"{', '.join(f'{f:.0f}' for f in finals)} | {_published(grid['envs'][env], runs[0]['frames'])} | {'–' if target is None else target} | {met} "
+            f"{', '.join(f'{f:.0f}' for f in finals)} | {_published(grid['envs'][env], runs[0]['frames'])} "
             f"| {wall / 60:.1f} min "
             f"| {rate:.0f} | {f'{resumed} of {len(runs)}' if resumed else 'no'} |"
         )
@@ -391,7 +390,7 @@ def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
                     continue
                 at = [np.interp(frames, steps, c) for c in per_seed]
                 rows.append(f"| {env} | {algo} | {frames} | {len(runs)} | {np.mean(at):.0f} ± {np.std(at):.0f} (mean over "
-                            f"seeds at the step) | {', '.join(f'{v:.0f}' for v in at)} | {_published(spec, frames)} | | | | | |")
+                            f"seeds at the step) | {', '.join(f'{v:.0f}' for v in at)} | {_published(spec, frames)} | | | |")
     return rows
 
 
@@ -498,7 +497,7 @@ def _returns(result: dict) -> dict[int, float]:
 
 
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
-    """Mean evaluation return per algo over frames (the seeds' range shaded, targets dashed, the
+    """Mean evaluation return per algo over frames (the seeds' range shaded, the
     references' curves of the mean over seeds gray, their std shaded) and over training minutes."""
     plt = _pyplot() if results else None
     if plt is None:
@@ -518,9 +517,6 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         steps, per_seed = seed_curves([_returns(r) for r in runs])
         (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({_seed_count(len(runs))})")
         ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.2)
-        target = spec["targets"].get(algo)
-        if target is not None:
-            ax.axhline(target, color=line.get_color(), linestyle="--", linewidth=0.8)
         for i, r in enumerate(runs):  # each seed over its own training time
             timed = [(p[2] / 60, p[1]) for p in r["curve"] if len(p) == 3 and p[2] is not None]
             if timed:
@@ -530,7 +526,7 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         ax.axhline(value, color="gray", linestyle=style, linewidth=1.0, label=f"{label}: {value:g}")
     _frames_axis(ax)
     ax.set_ylabel("deterministic evaluation return")
-    ax.set_title(f"{results[0]['env']} (dashed: targets; gray: published)", fontsize=10)
+    ax.set_title(f"{results[0]['env']} (gray: published)", fontsize=10)
     ax.legend(fontsize=7)
     ax_time.set_xlabel("training minutes, this machine")
     ax_time.set_title("the same runs over time", fontsize=10)
