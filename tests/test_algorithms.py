@@ -74,3 +74,18 @@ def test_an_unknown_algorithm_in_a_saved_config_is_one_line(tmp_path):
     (tmp_path / "config.yaml").write_text("algo:\n  name: crossq\n")
     with pytest.raises(ConfigError, match=r"^algo\.name: 'crossq' is not one of sac, sac_v1, td3, ddpg$"):
         compose([], base=tmp_path / "config.yaml")
+
+
+def test_a_saved_config_with_every_algorithm_s_fields_resumes_as_its_own(tmp_path):
+    """A run folder's config.yaml written when one schema held every algorithm's fields (DDPG's
+    saved its critic count, delay and smoothing noise): those it never read are dropped; a field
+    no algorithm has is still refused."""
+    saved = tmp_path / "config.yaml"
+    saved.write_text("algo:\n  name: ddpg\n  lr: 0.001\n  num_qvalue_nets: 1\n  policy_delay: 1\n  policy_noise: 0.0\n"
+                     "  alpha_init: 1.0\n  exploration_noise: 0.2\nenv: Pendulum-v1\n")
+    cfg = compose([], base=saved)
+    assert type(cfg.algo) is ALGORITHMS["ddpg"].config and cfg.algo.lr == 0.001 and cfg.algo.exploration_noise == 0.2
+    assert not hasattr(cfg.algo, "policy_delay")
+    saved.write_text("algo:\n  name: ddpg\n  bogus: 1\nenv: Pendulum-v1\n")
+    with pytest.raises(ConfigError, match=r"^algo\.bogus: algo=ddpg does not read it$"):
+        compose([], base=saved)
