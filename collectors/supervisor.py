@@ -87,15 +87,16 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
     batches = iter(collector)
     cut = ""  # why the alarm ended the wait: "finished" or "hung"
     waiting, deadline = False, 0.0
+    dead: WorkerFailure | None = None  # a worker dead when the wait was cut: the culprit, not a hang
 
     def tick(signum, frame):
-        nonlocal cut, waiting
+        nonlocal cut, waiting, dead
         if not waiting:
             return
         if finished():
             cut = "finished"
         elif time.monotonic() >= deadline:
-            cut = "hung"
+            cut, dead = "hung", find_failure(collector, fault_dir)
         else:
             return
         waiting = False  # once: TorchRL's shutdown on the way out is not cut again
@@ -117,13 +118,13 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
             # clean-up raises ValueError closing a SIGSTOPped one (a SIGTERM waits on it).
             except (RuntimeError, ValueError, _NoBatch) as err:
                 waiting = False
+                if cut == "hung":  # the workers TorchRL kills on the way out did not die by themselves
+                    raise (dead or hung) from None
                 failure = find_failure(collector, fault_dir)
                 if failure is not None:
                     raise failure from err
                 if cut == "finished":
                     return
-                if cut == "hung":  # the workers it then kills did not die by themselves
-                    raise hung from None
                 raise
             finally:
                 waiting = False

@@ -24,7 +24,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from collectors.guard import ActionError, EnvGuard, NonFiniteError, VectorEnvGuard
-from helpers import (children, claimed_frames, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of, summary_of,
+from helpers import (children, command_line, finish, launch, leaked_shm, run, shm_entries, stderr_of, summary_of,
                      wait_for_claims, workers_of)
 from collectors.replay import OwnedLock, WriteLockLost, make_replay_buffer
 from collectors.warm import worker_pids
@@ -417,17 +417,19 @@ def test_signals_at_other_moments_end_with_a_summary_and_nothing_left(tmp_path, 
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_path):
-    """A few minutes of training with a worker SIGKILLed every 20 s: the learner's resident
-    memory grows < 10% after warm-up; file descriptors and threads do not grow."""
+    """Minutes of training with a worker SIGKILLed every 20 s, six times, then Ctrl-C: the
+    learner's resident memory grows < 10% after warm-up; file descriptors and threads do not
+    grow. Timed by the clock, not by frames: a faster machine would otherwise end the run before
+    its kills."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, "total_frames=24000", "eval_every=100000", "collector.max_worker_restarts=100",
+    proc = launch(run_dir, "total_frames=10000000", "eval_every=100000000", "collector.max_worker_restarts=100",
                   "replay.capacity=100000")
     try:
         wait_for_claims(run_dir, 3000, proc, timeout=300)
         main = psutil.Process(proc.pid)
         samples, kills = [], 0
-        while proc.poll() is None and claimed_frames(run_dir) < 21000:
-            time.sleep(20)
+        while proc.poll() is None and kills < 6:
+            time.sleep(12)
             victims = workers_of(proc)
             if proc.poll() is not None or not victims:
                 break
@@ -435,12 +437,13 @@ def test_soak_with_periodic_worker_kills_keeps_memory_fds_and_threads_flat(tmp_p
             kills += 1
             time.sleep(8)  # the restart has settled
             samples.append((main.memory_info().rss, main.num_fds(), main.num_threads()))
-        finish(proc, 600)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(120) == 130, stderr_of(proc)[-3000:]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     summary = summary_of(run_dir)
-    assert summary["worker_restarts"] == kills >= 5, (summary, kills)
+    assert summary["worker_restarts"] == kills == 6, (summary, kills)
     (rss0, fds0, threads0), (rss1, fds1, threads1) = samples[1], samples[-1]
     print(f"soak: {kills} kills, rss {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MiB, fds {fds0} -> {fds1}, threads {threads0} -> {threads1}")
     assert rss1 < 1.10 * rss0 and fds1 <= fds0 + 2 and threads1 <= threads0 + 2, samples

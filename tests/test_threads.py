@@ -92,7 +92,7 @@ def test_a_compiled_learner_runs_on_the_count_set_after_it_compiled():
     from pipeline.bench.learner import make_bench_learner, synthetic_batch
 
     torch.set_num_threads(2)
-    learner = make_bench_learner("sac", "ours", True, torch.device("cpu"), width=64)
+    learner = make_bench_learner("sac", "offpolicy", True, torch.device("cpu"), width=64)
     batch = synthetic_batch(256, torch.device("cpu"))
     for _ in range(3):  # compiled at 2 threads, forward and backward
         learner.update(batch)
