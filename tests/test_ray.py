@@ -16,7 +16,7 @@ import psutil
 import pytest
 import torch
 
-from helpers import command_line, finish, launch, stderr_of, wait_for_claims, workers_of
+from helpers import command_line, finish, launch, leaked_shm, shm_entries, stderr_of, wait_for_claims, workers_of
 from collectors.replay import make_replay_buffer
 from pipeline.checkpoint import restore_buffer, verified
 from pipeline.config import ConfigError, compose
@@ -123,13 +123,17 @@ def test_torchrl_ray_collector_stalls_with_endless_total_frames():
     """The TorchRL 0.14.1 defect our backend works around: ``RayCollector.start()`` with
     ``total_frames=-1`` writes one batch per actor into its Ray-hosted buffer, then nothing.
     (The training test above collects 2400 frames from 2 actors of 200-frame batches.)
-    If this starts failing, TorchRL fixed it, and ``collectors/ray_workers.py`` can say so."""
+    If this starts failing, TorchRL fixed it, and ``collectors/ray_workers.py`` can say so.
+    Its actors, ended by ``ray.shutdown()``, also leave semaphores in /dev/shm that no process
+    maps (offpolicy's Ray backend, tested above, leaves none): they are removed here, so that
+    the suite's check of /dev/shm keeps judging offpolicy's own processes."""
     import ray
     from torchrl.collectors.distributed import RayCollector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     from collectors.envs import env_factory
 
+    before = shm_entries()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         buffer = ReplayBuffer(
@@ -150,6 +154,11 @@ def test_torchrl_ray_collector_stalls_with_endless_total_frames():
         collector.shutdown()
     finally:
         ray.shutdown()
+        deadline = time.monotonic() + 5  # the actors' processes exit a moment after
+        while time.monotonic() < deadline and not leaked_shm(before):
+            time.sleep(0.2)
+        for name in leaked_shm(before):
+            os.unlink(f"/dev/shm/{name}")
     assert sizes[-1] == 2 * 100, sizes
 
 
