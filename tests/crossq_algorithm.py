@@ -13,7 +13,6 @@ from pipeline.fields import doc
 
 @dataclass
 class CrossQConfig(SACConfig):
-    name: str = doc("the algorithm (the algo group's option that chose it)", "crossq")
     critic_width: int = doc("hidden units per critic layer (the paper's critics are wider than the actor)", 128)
 
     POSITIVE = SACConfig.POSITIVE + ("critic_width",)

@@ -6,12 +6,11 @@ from dataclasses import dataclass
 
 from pipeline.algos.base import register
 from pipeline.algos.deterministic import Deterministic, NoiseConfig
-from pipeline.fields import doc
 
 
 @dataclass
 class DDPGConfig(NoiseConfig):
-    name: str = doc("the algorithm (the algo group's option that chose it)", "ddpg")
+    """DDPG reads no critic count, delay or smoothing: one critic, an actor step every update."""
 
 
 class DDPG(Deterministic):

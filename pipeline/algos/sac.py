@@ -13,7 +13,6 @@ from pipeline.fields import doc
 
 @dataclass
 class SACConfig(AlgoConfig):
-    name: str = doc("the algorithm (the algo group's option that chose it)", "sac")
     num_qvalue_nets: int = doc("critics in the ensemble (twin Q = 2)", 2)
     alpha_init: float = doc("initial temperature α", 1.0)
     fixed_alpha: bool = doc("keep α fixed instead of learning it", False)

@@ -12,7 +12,6 @@ from pipeline.fields import doc
 
 @dataclass
 class TD3Config(NoiseConfig):
-    name: str = doc("the algorithm (the algo group's option that chose it)", "td3")
     num_qvalue_nets: int = doc("critics in the ensemble (twin Q = 2)", 2)
     policy_delay: int = doc("critic updates per actor update", 2)
     policy_noise: float = doc("target policy smoothing noise σ, in half-ranges", 0.2)
