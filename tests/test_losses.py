@@ -1093,16 +1093,21 @@ def test_a_compilation_that_fails_ahead_leaves_the_eager_update_with_a_warning(c
 @pytest.mark.slow
 def test_a_process_compiles_more_than_eight_losses(monkeypatch):
     """TorchRL wraps every loss's forward in one function, of which dynamo kept 8 compiled
-    versions: the bench compiles 12 learners, and from the ninth on they ran eager."""
+    versions: the bench compiles 12 learners, and from the ninth on they ran eager.
+
+    The limit is set through torch's own ``config.patch``: pytest's ``monkeypatch`` reads a
+    module's ``__dict__``, where torch's configs are not, and so deletes the setting on undo,
+    hiding it from every later test in the process."""
     from torch._dynamo.testing import CompileCounter
 
     from pipeline.learner import Learner
 
     counter, compile = CompileCounter(), torch.compile
     monkeypatch.setattr(torch, "compile", lambda model, options=None: compile(model, backend=counter))
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 8)
     torch._dynamo.reset()
     batch = make_batch(16)
-    for _ in range(10):
-        Learner(_build("ddpg"), lr=1e-3, tau=0.1, device=torch.device("cpu"), compile=True).update(batch)
+    with torch._dynamo.config.patch(recompile_limit=8):
+        for _ in range(10):
+            Learner(_build("ddpg"), lr=1e-3, tau=0.1, device=torch.device("cpu"), compile=True).update(batch)
     assert counter.frame_count == 10
+    assert torch._dynamo.config.recompile_limit >= 8  # still there for the next test to read

@@ -84,6 +84,25 @@ def test_offpolicy_runs_with_the_defaults_and_says_its_shape():
     assert row["compile"] is False  # 600 updates: too few to pay for a compilation
 
 
+@pytest.mark.parametrize("long_run_s, expected", [(20.0, 100.0), (5.0, None)])
+def test_the_sota_rate_drops_the_warm_up_run_and_refuses_a_shorter_long_run(tmp_path, monkeypatch, long_run_s, expected):
+    """The first run in a process tree paid one-off costs and once made the short run the
+    longer one: a negative rate. It is discarded, and a long run no longer than the short one
+    (the machine's speed changed) is refused by name rather than printed as a rate."""
+    (tmp_path / "sac.py").write_text("")
+    lengths, clock = iter([100.0, 10.0, long_run_s]), [0.0]
+    def run(args, **kwargs):
+        clock[0] += next(lengths)
+        return peers.subprocess.CompletedProcess(args, 0, "", "")
+    monkeypatch.setattr(peers.subprocess, "run", run)
+    monkeypatch.setattr(peers.time, "perf_counter", lambda: clock[0])
+    row = peers.torchrl_sota(str(tmp_path), "Pendulum-v1", 1000)
+    if expected is None:
+        assert "took no longer than its 2000-frame run (5.0 s, 10.0 s)" in row["skipped"]
+    else:
+        assert row["updates_per_s"] == expected and row["runs"] == {"2000": 10.0, "3000": 20.0}
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not (SOTA / "sac.py").is_file(), reason="no copy of TorchRL's sota SAC script beside the repo")
 def test_the_sota_script_is_timed_from_two_runs():

@@ -10,7 +10,8 @@ timed after learning starts, as its loop allows:
 - TorchRL's ``sota-implementations/sac/sac.py`` (the folder given by ``--sota-sac``, run from a
   copy with its own defaults: 8 envs in a ParallelEnv): it prints no rate, so it runs twice with
   different lengths, and the rate is the difference of their updates over the difference of
-  their wall times (start-up and warm-up cancel).
+  their wall times (start-up and warm-up cancel). A first short run is discarded: the first
+  start in a process tree pays one-off costs (cold imports, caches) the later ones do not.
 - offpolicy: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
   (between its quarter marks).
 
@@ -78,7 +79,7 @@ def stable_baselines(library: str, env_id: str, steps: int) -> dict:
 
 def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
     """TorchRL's sota SAC script: runs of ``frames`` and 2 × ``frames`` (in thousands, its batch),
-    updates/s from their difference."""
+    updates/s from their difference, after a discarded warm-up run."""
     if not folder:
         return {"skipped": "no --sota-sac folder given (pytorch/rl's sota-implementations/sac)"}
     if not (Path(folder) / "sac.py").is_file():
@@ -88,7 +89,7 @@ def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         copy = Path(tmp) / "sac"
         shutil.copytree(folder, copy)
-        for total in (short, 2 * short - LEARNING_STARTS):
+        for run, total in enumerate((short, short, 2 * short - LEARNING_STARTS)):
             start = time.perf_counter()
             out = subprocess.run(
                 [sys.executable, "sac.py", f"env.name={env_id}", f"collector.total_frames={total}",
@@ -97,9 +98,12 @@ def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
             )
             if out.returncode:
                 return {"skipped": f"sac.py failed (exit {out.returncode}): {_last_line(out.stderr)}"}
-            # every batch trains, from the one that reaches init_random_frames: one update a frame
-            runs[total] = time.perf_counter() - start
+            if run:  # every batch trains, from the one that reaches init_random_frames: one update a frame
+                runs[total] = time.perf_counter() - start
     (u1, t1), (u2, t2) = sorted(runs.items())
+    if t2 <= t1:
+        return {"skipped": f"sac.py's {u2}-frame run took no longer than its {u1}-frame run ({t2:.1f} s, {t1:.1f} s): "
+                           "the machine's speed changed between them"}
     return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()},
             "versions": _versions("torchrl", "torch")}
 
