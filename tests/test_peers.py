@@ -104,6 +104,7 @@ def test_the_sota_rate_drops_the_warm_up_run_and_refuses_a_shorter_long_run(tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # three runs of TorchRL's script: over 300 s on 2 busy cores
 @pytest.mark.skipif(not (SOTA / "sac.py").is_file(), reason="no copy of TorchRL's sota SAC script beside the repo")
 def test_the_sota_script_is_timed_from_two_runs():
     row = peers.torchrl_sota(str(SOTA), "Pendulum-v1", 1000)
