@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import warnings
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -270,10 +271,16 @@ def inspect_env(env_id: str) -> EnvInfo:
         raise EnvError(f"env: cannot import {module!r} for {env_id!r} ({err})") from None
     except gym.error.Error as err:
         raise EnvError(f"env: unknown gymnasium id {env_id!r} ({str(err).splitlines()[0]})") from None
-    try:
-        probe = gym_make(env_id)
-    except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
-        raise EnvError(f"env: cannot make {env_id!r} ({described(err)})") from None
+    # gymnasium warns that an old version is out of date before it fails to make it: the error
+    # alone names the culprit in one line, and a warning of an env that is made is shown as before.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            probe = gym_make(env_id)
+        except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
+            raise EnvError(f"env: cannot make {env_id!r} ({described(err)})") from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     try:
         obs_space, act_space = probe.observation_space, probe.action_space
     finally:

@@ -70,14 +70,17 @@ def test_bad_input_is_one_line_naming_the_field(override, field, capsys, tmp_pat
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir()), "no run folder is left"
 
 
-def test_bad_input_exit_code_from_the_shell(tmp_path):
+@pytest.mark.parametrize("env_id", ["NoSuchEnv-v0", "HalfCheetah-v3"])
+def test_bad_input_exit_code_from_the_shell(env_id, tmp_path):
+    """From the shell, with no pytest capturing warnings: gymnasium warned that HalfCheetah-v3
+    is out of date (two lines) before it failed to make it."""
     proc = subprocess.run(
-        [sys.executable, "-m", "pipeline", "train", "env=NoSuchEnv-v0", f"run_dir={tmp_path}/r"],
+        [sys.executable, "-m", "pipeline", "train", f"env={env_id}", f"run_dir={tmp_path}/r"],
         capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
-    assert "NoSuchEnv-v0" in proc.stderr
+    assert env_id in proc.stderr
     assert not (tmp_path / "r").exists(), "nothing may start before the input is validated"
 
 
