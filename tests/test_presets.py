@@ -22,7 +22,15 @@ def test_preset_none_and_other_algorithms_keep_the_algorithms_own_settings():
     cfg = compose(["env=Hopper-v5", "preset=none"])
     assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.publish_every, cfg.preset_choice) == (3e-4, False, 100, "")
     assert compose(["env=Hopper-v5", "algo=td3"]).preset_choice == ""
-    assert compose(["env=HalfCheetah-v5"]).preset_choice == ""
+    assert compose(["env=HalfCheetah-v5", "algo=td3"]).preset_choice == ""
+    assert compose(["env=Walker2d-v5"]).preset_choice == ""
+
+
+def test_halfcheetahs_preset_changes_the_settings_and_keeps_the_shape():
+    cfg = compose(["env=HalfCheetah-v5"])
+    assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.algo.alpha_init) == (1e-3, True, 0.2)
+    assert (cfg.collector.sync, cfg.publish_every) == (compose(["env=HalfCheetah-v5", "preset=none"]).collector.sync, 100)
+    assert "preset for HalfCheetah-v5 (configs/presets/sac/HalfCheetah-v5.yaml" in cfg.preset_choice
 
 
 def test_a_resumed_run_keeps_its_saved_values(tmp_path):

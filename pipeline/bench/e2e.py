@@ -43,7 +43,7 @@ def bench_end_to_end(
         cfg = compose([*shape,
             f"env={env_id}", f"total_frames={frames}", "init_random_frames=256", f"eval_every={10 * frames}",
             f"checkpoint_every={10 * frames}", f"run_dir={tmp}/run", "logger.progress=false", "eval_episodes=1",
-            f"collector.backend={backend}",
+            f"collector.backend={backend}", "preset=none",  # the SAC of the papers, as SB3 beside it runs
         ])
         settle()
         before = learner_alone(torch.get_num_threads(), cfg.compile)  # the threads train() takes under threads=0

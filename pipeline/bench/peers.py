@@ -12,7 +12,8 @@ timed after learning starts, as its loop allows:
   different lengths, and the rate is the difference of their updates over the difference of
   their wall times (start-up and warm-up cancel). A first short run is discarded: the first
   start in a process tree pays one-off costs (cold imports, caches) the later ones do not.
-- offpolicy: ``offpolicy train`` with the defaults and no evaluation; the summary's steady updates/s
+- offpolicy: ``offpolicy train`` with the defaults and no evaluation, and without an env's preset
+  (the peers train with the SAC paper's lr 3e-4 and learned α); the summary's steady updates/s
   (between its quarter marks).
 
 A peer that is not installed, or not given, is skipped with its reason. A virtual machine's speed
@@ -116,7 +117,7 @@ def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict
         out = subprocess.run(
             [sys.executable, "-m", "pipeline", "train", f"env={env_id}", f"total_frames={frames}",
              f"init_random_frames={LEARNING_STARTS}", f"eval_every={10 * frames}", f"checkpoint_every={10 * frames}",
-             f"run_dir={run_dir}", "logger.progress=false", *overrides],
+             f"run_dir={run_dir}", "logger.progress=false", "preset=none", *overrides],
             capture_output=True, text=True, timeout=3600,
         )
         if out.returncode:
