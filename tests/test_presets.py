@@ -27,9 +27,9 @@ def test_preset_none_and_other_algorithms_keep_the_algorithms_own_settings():
 
 
 def test_halfcheetahs_preset_changes_the_settings_and_keeps_the_shape():
-    cfg = compose(["env=HalfCheetah-v5"])
+    cfg, plain = compose(["env=HalfCheetah-v5"]), compose(["env=HalfCheetah-v5", "preset=none"])
     assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.algo.alpha_init) == (1e-3, True, 0.2)
-    assert (cfg.collector.sync, cfg.publish_every) == (compose(["env=HalfCheetah-v5", "preset=none"]).collector.sync, 100)
+    assert (cfg.collector, cfg.publish_every) == (plain.collector, plain.publish_every)
     assert "preset for HalfCheetah-v5 (configs/presets/sac/HalfCheetah-v5.yaml" in cfg.preset_choice
 
 
