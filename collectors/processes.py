@@ -146,14 +146,15 @@ class ProcessWorkers:
     ``batches()`` yields once per batch a worker has inserted into the shared buffer itself.
     """
 
-    def __init__(self, collector, fault_dir: Path, batch_timeout: float, finished=lambda: False, write_lock=None):
+    def __init__(self, collector, fault_dir: Path, batch_timeout: float, finished=lambda: False, write_lock=None,
+                 gate=None, timeout: float = 5.0):
         self.collector, self.fault_dir, self.batch_timeout = collector, fault_dir, batch_timeout
-        self.finished, self.write_lock = finished, write_lock
+        self.finished, self.write_lock, self.gate, self.timeout = finished, write_lock, gate, timeout
         self.num_workers = collector.num_workers
 
     def batches(self):
         try:
-            yield from supervised(self.collector, self.fault_dir, self.batch_timeout, self.finished)
+            yield from supervised(self.collector, self.fault_dir, self.batch_timeout, self.finished, self._stuck)
         except WorkerFailure as failure:
             raise self._blocker_of(failure) or failure from None
 
@@ -170,6 +171,16 @@ class ProcessWorkers:
             return None
         return WorkerFailure(worker, f"blocked the replay buffer (worker {failure.worker} {failure.reason} "
                                      "waiting for the write lock it holds)")
+
+    def _stuck(self) -> WorkerFailure | None:
+        """The worker that has held the insert gate's lock for over ``timeout`` s: stopped inside
+        a claim, it holds up every other worker's next claim, and no batch would come."""
+        holder = self.gate.held_too_long(self.timeout) if self.gate is not None else 0
+        pids = self._pids()
+        if not holder or holder not in pids:
+            return None
+        return WorkerFailure(pids.index(holder), f"held the insert gate's lock for over {self.timeout:g} s "
+                                                 "(stopped or hung inside a claim), holding up the other workers")
 
     def push(self, weights) -> None:
         push_weights(self.collector, weights, self.fault_dir)

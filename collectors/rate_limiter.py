@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import fcntl
 import math
+import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,15 +46,16 @@ def claimed_frames(path: Path) -> int:
     """The frames claimed so far at the gate whose state file is ``path`` (0 while it does not
     exist yet): what a process watching a run from outside reads of its progress."""
     path = Path(path)
-    return int(np.fromfile(path, dtype=np.int64)[1]) if path.exists() and path.stat().st_size == 16 else 0
+    return InsertGate.read_claimed(path) if path.exists() else 0
 
 
 class InsertGate:
     """The workers' side: each batch claims its frames first and waits while none are left.
 
-    The state, [limit, claimed], lives in a small memory-mapped file so that the gate survives
-    any pickling into spawned workers; claims take an ``flock``. Installed as the TorchRL
-    collector's ``pre_collect_hook``. ``close()`` releases every waiting worker for shutdown.
+    The state, [limit, claimed, the claim lock's holder, since when it holds it], lives in a small
+    memory-mapped file so that the gate survives any pickling into spawned workers; claims take
+    an ``flock``. Installed as the TorchRL collector's ``pre_collect_hook``. ``close()`` releases
+    every waiting worker for shutdown.
 
     Args:
         path: the state file, created (or overwritten) here.
@@ -68,7 +71,7 @@ class InsertGate:
     def __init__(self, path: Path, frames_per_batch: int, limit: int, claimed: int = 0):
         self.path = Path(path)
         self.frames_per_batch = frames_per_batch
-        np.array([limit, claimed], dtype=np.int64).tofile(self.path)
+        np.array([limit, claimed, 0, 0], dtype=np.int64).tofile(self.path)
         self._state = None
 
     def __getstate__(self) -> dict:
@@ -77,8 +80,27 @@ class InsertGate:
     @property
     def state(self) -> np.memmap:
         if self._state is None:
-            self._state = np.memmap(self.path, dtype=np.int64, mode="r+", shape=(2,))
+            self._state = np.memmap(self.path, dtype=np.int64, mode="r+", shape=(4,))
         return self._state
+
+    def held_too_long(self, timeout: float) -> int:
+        """The pid that has held the claim lock for over ``timeout`` s, 0 if none: a worker
+        stopped inside a claim (SIGSTOP) holds it for ever, and every other worker's next claim
+        waits on it, so the learner, which never takes it, watches it instead."""
+        holder, since = int(self.state[2]), int(self.state[3])
+        return holder if holder and time.monotonic_ns() - since > timeout * 1e9 else 0
+
+    @contextmanager
+    def locked(self):
+        """The claim lock, with its holder's pid and the time it took the lock in the state."""
+        with open(self.path, "rb") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.state[3], self.state[2] = time.monotonic_ns(), os.getpid()
+            try:
+                yield
+            finally:
+                self.state[2] = 0
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
     def __call__(self) -> None:
         pause = self.FIRST_PAUSE_S
@@ -97,15 +119,11 @@ class InsertGate:
         state = self.state
         if state[1] + self.frames_per_batch > state[0]:  # an unlocked look: waiting workers poll without the lock
             return False
-        with open(self.path, "rb") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                if state[1] + self.frames_per_batch <= state[0]:
-                    state[1] += self.frames_per_batch
-                    return True
-                return False
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+        with self.locked():
+            if state[1] + self.frames_per_batch <= state[0]:
+                state[1] += self.frames_per_batch
+                return True
+            return False
 
     def set_limit(self, limit: int) -> None:
         self.state[0] = limit
@@ -126,7 +144,7 @@ class InsertGate:
     @staticmethod
     def read_claimed(path: Path) -> int:
         state = np.fromfile(path, dtype=np.int64)
-        return int(state[1]) if state.size == 2 else 0
+        return int(state[1]) if state.size in (2, 4) else 0  # 2 values: a gate file kept without its lock's holder
 
 
 class RateLimiter:

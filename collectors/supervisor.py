@@ -77,13 +77,14 @@ def _no_batch(signum, frame):
 TICK_S = 1.0
 
 
-def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda: False):
+def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda: False, stuck=lambda: None):
     """Iterate ``collector``, raising a ``WorkerFailure`` in place of TorchRL's bare error, and
     when no batch arrives within ``batch_timeout`` s (TorchRL waits forever on live but hung
     workers). Each second of a wait, SIGALRM asks ``finished()``: true once the run has all its
     frames (the callback then lets the workers go), when sync workers may wait for a round the
-    gate no longer admits, and the iteration ends. Only a look that ends the wait raises, and
-    only inside it, so this runs in the main thread."""
+    gate no longer admits, and the iteration ends. It asks ``stuck()`` too: a ``WorkerFailure``
+    for a live worker known to hold up the others, which ends the wait sooner. Only a look that
+    ends the wait raises, and only inside it, so this runs in the main thread."""
     batches = iter(collector)
     cut = ""  # why the alarm ended the wait: "finished" or "hung"
     waiting, deadline = False, 0.0
@@ -95,6 +96,8 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
             return
         if finished():
             cut = "finished"
+        elif (dead := stuck()) is not None:
+            cut = "hung"
         elif time.monotonic() >= deadline:
             cut, dead = "hung", find_failure(collector, fault_dir)
         else:
@@ -103,7 +106,6 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
         raise _NoBatch()
 
     previous = signal.signal(signal.SIGALRM, tick)
-    hung = WorkerFailure(-1, f"no worker delivered a batch within {batch_timeout:g} s")
     interval = min(TICK_S, batch_timeout)
     try:
         while True:
@@ -119,7 +121,7 @@ def supervised(collector, fault_dir: Path, batch_timeout: float, finished=lambda
             except (RuntimeError, ValueError, _NoBatch) as err:
                 waiting = False
                 if cut == "hung":  # the workers TorchRL kills on the way out did not die by themselves
-                    raise (dead or hung) from None
+                    raise (dead or WorkerFailure(-1, f"no worker delivered a batch within {batch_timeout:g} s")) from None
                 failure = find_failure(collector, fault_dir)
                 if failure is not None:
                     raise failure from err

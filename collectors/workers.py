@@ -83,4 +83,5 @@ def start_workers(
                 pre_collect_hook=gate),
         batch_timeout,
     )
-    return ProcessWorkers(collector, fault_dir, batch_timeout, finished=finished, write_lock=replay_buffer.write_lock)
+    return ProcessWorkers(collector, fault_dir, batch_timeout, finished=finished, write_lock=replay_buffer.write_lock,
+                          gate=gate, timeout=timeout)

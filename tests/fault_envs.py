@@ -71,6 +71,35 @@ class StartupFaultPendulum(PendulumEnv):
 gym.register("StartupFaultPendulum-v0", entry_point=StartupFaultPendulum, max_episode_steps=200)
 
 
+class GateStopPendulum(PendulumEnv):
+    """Pendulum whose worker, at ``FAULT_STEP`` (once: ``FAULT_ONCE``, into which it writes the
+    time), takes the run's insert-gate lock as a claim does (``FAULT_GATE``: the gate's state
+    file) and SIGSTOPs itself holding it: a worker stopped inside a claim."""
+
+    steps = 0
+
+    def step(self, action):
+        import multiprocessing
+        import signal
+        from pathlib import Path
+
+        from collectors.rate_limiter import InsertGate
+
+        out = super().step(action)
+        self.steps += 1
+        at_step = int(os.environ.get("FAULT_STEP", "300"))
+        if self.steps == at_step and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
+            gate = object.__new__(InsertGate)  # the worker's own gate, as unpickled in it
+            gate.__dict__.update(path=Path(os.environ["FAULT_GATE"]), frames_per_batch=0, lock_timeout=60.0, _state=None)
+            with gate.locked():
+                Path(os.environ["FAULT_ONCE"]).write_text(str(time.time()))
+                os.kill(os.getpid(), signal.SIGSTOP)
+        return out
+
+
+gym.register("GateStopPendulum-v0", entry_point=GateStopPendulum, max_episode_steps=200)
+
+
 class HangOnClosePendulum(PendulumEnv):
     """Pendulum whose ``close()`` in a worker process never returns: the worker cannot stop."""
 

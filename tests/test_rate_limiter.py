@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import signal
 import time
 
-from collectors.rate_limiter import InsertGate, SamplesPerInsert
+from collectors.rate_limiter import InsertGate, SamplesPerInsert, claimed_frames
 
 
 def test_updates_follow_the_ratio_after_min_frames():
@@ -54,3 +56,31 @@ def test_closed_gate_releases_waiting_workers(tmp_path):
     gate()
     assert time.monotonic() - start < 2
     assert gate.claimed == 0, "a closed gate grants nothing"
+
+
+def _stop_holding_the_lock(gate: InsertGate, held):
+    with gate.locked():
+        held.set()
+        os.kill(os.getpid(), signal.SIGSTOP)
+
+
+def test_a_holder_stopped_inside_a_claim_is_named_once_it_has_held_the_lock_too_long(tmp_path):
+    """A worker SIGSTOPped inside a claim holds the gate's lock for ever and every other claim
+    waits on it: the learner, which never takes the lock, reads who holds it and since when."""
+    gate = InsertGate(tmp_path / "gate", frames_per_batch=100, limit=1000)
+    assert gate.held_too_long(0) == 0
+    ctx = mp.get_context("spawn")
+    held = ctx.Event()
+    holder = ctx.Process(target=_stop_holding_the_lock, args=(gate, held))
+    holder.start()
+    try:
+        assert held.wait(30)
+        assert gate.held_too_long(30) == 0, "held for less than the timeout: not hung"
+        time.sleep(1.2)
+        assert gate.held_too_long(1) == holder.pid
+    finally:
+        holder.kill()
+        holder.join(10)
+    gate()  # the kernel released the dead holder's lock
+    assert gate.claimed == 100 and gate.held_too_long(0) == 0
+    assert claimed_frames(tmp_path / "gate") == 100

@@ -225,6 +225,24 @@ def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_pat
         writer.join(10)
 
 
+def test_a_worker_stopped_inside_a_claim_is_named_and_the_run_finishes(tmp_path, monkeypatch):
+    """A worker SIGSTOPped while it held the insert gate's lock: its peer's next claim waits on
+    it, so no batch comes. The learner reported only that after the batch timeout (60 s), naming
+    no worker. It now names the stopped one once it has held the lock for collector.timeout_s, and
+    the restarted run finishes with every frame."""
+    once = tmp_path / "once"
+    monkeypatch.setenv("FAULT_STEP", "150")
+    monkeypatch.setenv("FAULT_ONCE", str(once))
+    monkeypatch.setenv("FAULT_GATE", str(tmp_path / "run" / "insert_gate"))
+    summary = run(tmp_path, "env=fault_envs:GateStopPendulum-v0", *SHORT, "collector.workers=2",
+                  "collector.envs_per_worker=1", "collector.timeout_s=5")
+    assert summary["frames"] >= 1600 and summary["worker_restarts"] == 1, summary
+    failure = summary["worker_failures"][0]
+    assert "held the insert gate's lock for over 5 s" in failure["reason"] and failure["worker"] in (0, 1), failure
+    stopped_at = float(once.read_text())
+    assert stopped_at + 5 < failure["detected_at"] < stopped_at + 5 + 20, failure
+
+
 def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5,
                                extra: tuple[str, ...] = ()) -> dict:
     """Train in a subprocess, ``sig`` one of its 2 workers once ``kill_at`` frames are claimed."""
@@ -458,6 +476,7 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
                   "collector.batch_timeout_s=5")
     try:
         wait_for_claims(run_dir, 400, proc)  # still in the random warm-up: no weight push to time out
+        suspended_at = time.time()
         for worker in workers_of(proc):
             worker.suspend()
         finish(proc, 240)
@@ -466,7 +485,9 @@ def test_workers_that_all_hang_while_the_learner_waits_are_restarted(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     summary = summary_of(run_dir)
     assert summary["worker_restarts"] == 1 and summary["frames"] == 1200, summary
-    assert "delivered a batch within 5 s" in summary["worker_failures"][0]["reason"]
+    failure = summary["worker_failures"][0]
+    assert "delivered a batch within 5 s" in failure["reason"]
+    assert suspended_at + 3 < failure["detected_at"] < suspended_at + 5 + 20, failure  # when it was seen, not when the wait began
 
 
 def test_a_collected_weight_sync_scheme_sends_nothing_to_the_workers():
