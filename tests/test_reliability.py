@@ -299,7 +299,8 @@ def test_a_sync_run_with_a_killed_worker_finishes_with_every_frame_and_update(tm
 
 
 def test_hung_worker_never_blocks_the_learner(tmp_path):
-    """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s.
+    """A SIGSTOPped worker answers nothing: the weight push gives up after collector.timeout_s
+    (or, stopped holding a lock the other worker waits on, it is named once it has held it that long).
 
     Alone this is detected a little after the 5 s timeout; on a machine busy with other work the
     learner reaches its next push later. The bound is what matters: a few timeouts, never the
@@ -307,7 +308,8 @@ def test_hung_worker_never_blocks_the_learner(tmp_path):
     """
     summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 20, total=1600)
     reason = summary["worker_failures"][0]["reason"]
-    assert "did not acknowledge a weight push within 5 s" in reason or "blocked the replay buffer" in reason, reason
+    stopped_in_a_lock = "blocked the replay buffer" in reason or "held the insert gate's lock for over 5 s" in reason
+    assert "did not acknowledge a weight push within 5 s" in reason or stopped_in_a_lock, reason
 
 
 @pytest.mark.slow
