@@ -129,8 +129,9 @@ class InsertGate:
         self.state[0] = limit
 
     def rebase(self, inserted: int) -> None:
-        """Forget the claims of workers that are gone: fresh workers start from what is in."""
-        self.state[1] = inserted
+        """Forget the claims of workers that are gone, and the lock one of them may have died
+        holding: fresh workers start from what is in."""
+        self.state[1], self.state[2] = inserted, 0
 
     def close(self) -> None:
         """Release the waiting workers for shutdown. A batch a worker then collects is dropped by

@@ -81,6 +81,9 @@ def test_a_holder_stopped_inside_a_claim_is_named_once_it_has_held_the_lock_too_
     finally:
         holder.kill()
         holder.join(10)
+    assert gate.held_too_long(1) == holder.pid, "dead, it still holds the lock in the state"
+    gate.rebase(0)  # what a restart does once the old workers are gone
+    assert gate.held_too_long(0) == 0
     gate()  # the kernel released the dead holder's lock
     assert gate.claimed == 100 and gate.held_too_long(0) == 0
     assert claimed_frames(tmp_path / "gate") == 100
