@@ -23,7 +23,7 @@ def test_preset_none_and_other_algorithms_keep_the_algorithms_own_settings():
     assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.publish_every, cfg.preset_choice) == (3e-4, False, 100, "")
     assert compose(["env=Hopper-v5", "algo=td3"]).preset_choice == ""
     assert compose(["env=HalfCheetah-v5", "algo=td3"]).preset_choice == ""
-    assert compose(["env=Walker2d-v5"]).preset_choice == ""
+    assert compose(["env=Ant-v5"]).preset_choice == ""
 
 
 def test_halfcheetahs_preset_changes_the_settings_and_keeps_the_shape():
@@ -31,6 +31,13 @@ def test_halfcheetahs_preset_changes_the_settings_and_keeps_the_shape():
     assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.algo.alpha_init) == (1e-3, True, 0.2)
     assert (cfg.collector, cfg.publish_every) == (plain.collector, plain.publish_every)
     assert "preset for HalfCheetah-v5 (configs/presets/sac/HalfCheetah-v5.yaml" in cfg.preset_choice
+
+
+def test_walker2ds_preset_is_hoppers_settings_and_shape():
+    cfg, hopper = compose(["env=Walker2d-v5"]), compose(["env=Hopper-v5"])
+    assert (cfg.algo, cfg.collector, cfg.publish_every) == (hopper.algo, hopper.collector, hopper.publish_every)
+    assert cfg.algo != compose(["env=Walker2d-v5", "preset=none"]).algo
+    assert "preset for Walker2d-v5 (configs/presets/sac/Walker2d-v5.yaml" in cfg.preset_choice
 
 
 def test_a_resumed_run_keeps_its_saved_values(tmp_path):
