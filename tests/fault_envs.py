@@ -90,7 +90,7 @@ class GateStopPendulum(PendulumEnv):
         at_step = int(os.environ.get("FAULT_STEP", "300"))
         if self.steps == at_step and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
             gate = object.__new__(InsertGate)  # the worker's own gate, as unpickled in it
-            gate.__dict__.update(path=Path(os.environ["FAULT_GATE"]), frames_per_batch=0, lock_timeout=60.0, _state=None)
+            gate.__dict__.update(path=Path(os.environ["FAULT_GATE"]), frames_per_batch=0, _state=None)
             with gate.locked():
                 Path(os.environ["FAULT_ONCE"]).write_text(str(time.time()))
                 os.kill(os.getpid(), signal.SIGSTOP)
