@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -66,13 +69,14 @@ class Render:
 
     size: tuple[int, int] | None = None
 
-    def make(self, env_id: str) -> gym.Env:
+    def make(self, env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> gym.Env:
+        kwargs = dict(env_kwargs or {}, render_mode="rgb_array")
         if self.size is not None:
             try:
-                return gym_make(env_id, render_mode="rgb_array", width=self.size[0], height=self.size[1])
+                return gym_make(env_id, **kwargs, width=self.size[0], height=self.size[1])
             except TypeError:  # an env whose constructor takes no frame size
                 pass
-        return gym_make(env_id, render_mode="rgb_array")
+        return gym_make(env_id, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -97,10 +101,11 @@ class CollectionShape:
 
 def make_env(
     env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False,
-    render: Render | None = None,
+    render: Render | None = None, env_kwargs: Mapping[str, Any] | None = None,
 ) -> EnvBase:
     """One TorchRL env (a ``ReturnGymWrapper``); ``num_envs`` > 1 steps a gymnasium sync vector
-    env of that size inside it.
+    env of that size inside it. ``env_kwargs`` go to each gymnasium env's constructor, as
+    ``gymnasium.make(env_id, **env_kwargs)`` passes them.
 
     ``episode_starts`` adds TorchRL's ``InitTracker`` ("is_init"), for a policy with state to
     reset, such as Ornstein-Uhlenbeck noise; the others skip its cost (a fifth of a one-env step
@@ -121,7 +126,7 @@ def make_env(
             os.environ.clear()
             os.environ.update(worker.environ)
     if num_envs > 1:
-        envs = [_make_gym(env_id, worker, index, render) for index in range(num_envs)]
+        envs = [_make_gym(env_id, env_kwargs, worker, index, render) for index in range(num_envs)]
         if worker is None or worker.share_model:
             share_mujoco_model(envs)
         # In-process stepping: TorchRL's GymEnv(num_envs=...) would start an AsyncVectorEnv, a
@@ -131,7 +136,7 @@ def make_env(
         )
         env = ReturnGymWrapper(vector if worker is None else VectorEnvGuard(vector))
     else:
-        env = ReturnGymWrapper(_make_gym(env_id, worker, 0, render))
+        env = ReturnGymWrapper(_make_gym(env_id, env_kwargs, worker, 0, render))
     return TransformedEnv(env, InitTracker()) if episode_starts else env
 
 
@@ -234,16 +239,21 @@ def _itself(env: gym.Env) -> gym.Env:
     return env
 
 
-def _make_gym(env_id: str, worker: WorkerSpec | None, index: int, render: Render | None = None) -> gym.Env:
-    env = gym_make(env_id) if render is None else render.make(env_id)
+def _make_gym(
+    env_id: str, env_kwargs: Mapping[str, Any] | None, worker: WorkerSpec | None, index: int, render: Render | None = None
+) -> gym.Env:
+    env = gym_make(env_id, **(env_kwargs or {})) if render is None else render.make(env_id, env_kwargs)
     if worker is None:
         return env
     return EnvGuard(env, worker.worker, index, worker.fault_dir, worker.non_finite)
 
 
-def env_factory(env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False):
+def env_factory(
+    env_id: str, num_envs: int = 1, worker: WorkerSpec | None = None, episode_starts: bool = False,
+    env_kwargs: Mapping[str, Any] | None = None,
+):
     """A picklable constructor for the worker processes."""
-    return partial(make_env, env_id, num_envs, worker, episode_starts)
+    return partial(make_env, env_id, num_envs, worker, episode_starts, env_kwargs=dict(env_kwargs or {}))
 
 
 def reads_episode_starts(policy) -> bool:
@@ -256,12 +266,15 @@ def reads_episode_starts(policy) -> bool:
     return "is_init" in getattr(policy, "in_keys", ()) or any(getattr(m, "is_init_key", None) for m in modules)
 
 
-def inspect_env(env_id: str) -> EnvInfo:
-    """Check that ``env_id`` exists and has a flat Box observation and a Box action space.
+def inspect_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> EnvInfo:
+    """Check that ``env_id`` exists, makes with ``env_kwargs`` and has a flat Box observation
+    and a Box action space.
 
     ``package.module:EnvName-v0`` imports the module that registers the env first, as
-    ``gymnasium.make`` does.
+    ``gymnasium.make`` does. An argument the env's constructor does not take is named before
+    the env is made; one it takes with a value it cannot use, by a reset and a step.
     """
+    env_kwargs = dict(env_kwargs or {})
     module, _, name = env_id.rpartition(":")
     try:
         if module:
@@ -271,18 +284,25 @@ def inspect_env(env_id: str) -> EnvInfo:
         raise EnvError(f"env: cannot import {module!r} for {env_id!r} ({err})") from None
     except gym.error.Error as err:
         raise EnvError(f"env: unknown gymnasium id {env_id!r} ({str(err).splitlines()[0]})") from None
+    _check_arguments(env_id, spec, env_kwargs)
     # gymnasium warns that an old version is out of date before it fails to make it: the error
     # alone names the culprit in one line, and a warning of an env that is made is shown as before.
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            probe = gym_make(env_id)
+            probe = gym_make(env_id, **env_kwargs)
         except (ImportError, gym.error.Error) as err:  # a missing extra (Box2D, jax), a moved env
             raise EnvError(f"env: cannot make {env_id!r} ({described(err)})") from None
+        except Exception as err:  # an argument's value the constructor refuses
+            if not env_kwargs:
+                raise
+            raise EnvError(f"env_kwargs: {env_id!r} does not make with {env_kwargs} ({described(err)})") from None
     for w in caught:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     try:
         obs_space, act_space = probe.observation_space, probe.action_space
+        if env_kwargs:
+            _step_once(env_id, probe, env_kwargs)
     finally:
         probe.close()
     if not isinstance(act_space, gym.spaces.Box):
@@ -291,9 +311,38 @@ def inspect_env(env_id: str) -> EnvInfo:
         )
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise EnvError(f"env: {env_id!r} has observation space {obs_space}; accepted: a flat Box")
-    env = make_env(env_id)
+    env = make_env(env_id, env_kwargs=env_kwargs)
     try:
         action_spec = env.action_spec
     finally:
         env.close()
     return EnvInfo(env_id, int(obs_space.shape[0]), action_spec, spec.max_episode_steps)
+
+
+def _check_arguments(env_id: str, spec, env_kwargs: dict) -> None:
+    """``EnvError`` naming the first of ``env_kwargs`` that the env's constructor does not take
+    (one that takes ``**kwargs`` takes any)."""
+    if not env_kwargs or not isinstance(spec.entry_point, str):
+        return
+    try:
+        creator = gym.envs.registration.load_env_creator(spec.entry_point)
+        parameters = inspect.signature(creator).parameters.values()
+    except (ImportError, AttributeError, TypeError, ValueError):  # cannot tell before making it
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return
+    names = [p.name for p in parameters if p.kind is not inspect.Parameter.VAR_POSITIONAL]
+    for key in env_kwargs:
+        if key not in names:
+            raise EnvError(f"env_kwargs.{key}: {env_id!r} takes no such argument (it takes: {', '.join(names)})")
+
+
+def _step_once(env_id: str, env: gym.Env, env_kwargs: dict) -> None:
+    """A reset and one step of a uniform action: a value that makes but does not run is named here."""
+    try:
+        env.reset(seed=0)
+        env.action_space.seed(0)
+        _, reward, *_ = env.step(env.action_space.sample())
+        float(reward)
+    except Exception as err:
+        raise EnvError(f"env_kwargs: {env_id!r} made with {env_kwargs} does not step ({described(err)})") from None

@@ -31,6 +31,7 @@ def make_collector(
     fault_dir: Path,
     timeout: float = 5.0,
     pre_collect_hook=None,
+    env_kwargs: dict | None = None,
 ):
     """``shape.workers`` processes, each stepping ``shape.envs_per_worker`` batched envs; forked
     from a warm fork server, or spawned (``shape.start_method``: ``collectors/warm.py``). Called
@@ -45,6 +46,7 @@ def make_collector(
         fault_dir: where a crashing worker leaves its report for the learner.
         timeout: seconds a weight push or a buffer write may take before the worker counts as hung.
         pre_collect_hook: run in the worker before each batch (the rate limiter's gate).
+        env_kwargs: the arguments of the env constructors (``gymnasium.make(env_id, **env_kwargs)``).
 
     Iterating the collector yields once per batch handed to the loop (every worker's, when
     ``sync``). That alone does not bound collection: an async worker whose queue slot is taken
@@ -62,7 +64,7 @@ def make_collector(
             env_id, shape.envs_per_worker,
             WorkerSpec(worker, fault_dir, shape.non_finite, parent_pid, shape.nice, shape.share_model,
                        learner_pid=os.getpid(), seed=worker_seed(shape.seed, worker), environ=dict(os.environ)),
-            reads_episode_starts(policy),
+            reads_episode_starts(policy), env_kwargs,
         )
         for worker in range(shape.workers)
     ]

@@ -103,7 +103,8 @@ class RayWorkers:
     """
 
     def __init__(
-        self, env_id: str, policy, replay_buffer, gate, shape: CollectionShape, *, batch_timeout: float, cpus_per_worker: float
+        self, env_id: str, policy, replay_buffer, gate, shape: CollectionShape, *, batch_timeout: float, cpus_per_worker: float,
+        env_kwargs: dict | None = None,
     ):
         self.replay_buffer, self.gate, self.sync = replay_buffer, gate, shape.sync
         self.batch_timeout = batch_timeout
@@ -112,7 +113,7 @@ class RayWorkers:
         env_fns = [
             env_factory(
                 env_id, shape.envs_per_worker, WorkerSpec(worker, None, shape.non_finite, share_model=shape.share_model),
-                reads_episode_starts(policy),
+                reads_episode_starts(policy), env_kwargs,
             )
             for worker in range(shape.workers)
         ]

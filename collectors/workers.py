@@ -53,6 +53,7 @@ def start_workers(
     batch_timeout: float,
     finished: Callable[[], bool],
     cpus_per_worker: float = 1.0,
+    env_kwargs: dict | None = None,
 ) -> Workers:
     """The workers of ``backend`` ("process" or "ray"), started and ready.
 
@@ -69,18 +70,19 @@ def start_workers(
         batch_timeout: seconds without a batch (or a start) before the workers count as hung.
         finished: whether the run has every frame, so that a wait for a batch may end.
         cpus_per_worker: Ray's CPUs per actor.
+        env_kwargs: the arguments of every worker's env constructors.
     """
     if backend == "ray":
         from collectors.ray_workers import RayWorkers
 
         return RayWorkers(env_id, policy, replay_buffer, gate, shape, batch_timeout=batch_timeout,
-                          cpus_per_worker=cpus_per_worker)
+                          cpus_per_worker=cpus_per_worker, env_kwargs=env_kwargs)
     from collectors.processes import ProcessWorkers, make_collector
     from collectors.supervisor import started
 
     collector = started(
         partial(make_collector, env_id, policy, replay_buffer, shape, fault_dir=fault_dir, timeout=timeout,
-                pre_collect_hook=gate),
+                pre_collect_hook=gate, env_kwargs=env_kwargs),
         batch_timeout,
     )
     return ProcessWorkers(collector, fault_dir, batch_timeout, finished=finished, write_lock=replay_buffer.write_lock,

@@ -73,7 +73,7 @@ def train(config: list[str] | dict | None = None) -> dict:
     else:
         cfg = compose(overrides)
     try:
-        inspect_env(cfg.env)
+        inspect_env(cfg.env, cfg.env_kwargs)
     except EnvError as err:
         raise ConfigError(str(err)) from None
     return train_run(cfg)
@@ -123,12 +123,12 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, seed: int | None 
     if paths:
         try:
             require_extra("imageio", "imageio_ffmpeg", "PIL")
-            check_renders(cfg.env)
+            check_renders(cfg.env, env_kwargs=cfg.env_kwargs)
         except VideoError as err:
             raise RunError(str(err)) from None
         render = Render()
     seed = cfg.seed + EVAL_SEED if seed is None else seed
-    env = make_env(cfg.env, n, render=render)
+    env = make_env(cfg.env, n, render=render, env_kwargs=cfg.env_kwargs)
     try:
         result = run_episodes(make_worker_policy(cfg, run.info, run.learner), env, run.info.max_episode_steps or 1000,
                               seed=seed, record=len(paths))

@@ -108,6 +108,11 @@ class TrainConfig:
     logger: LoggerConfig = doc("logging (group logger)", factory=LoggerConfig)
     ray: RayConfig = doc("the Ray backend, collector.backend=ray (group ray)", factory=RayConfig)
     env: str = doc("gymnasium environment id with a Box action space", "Pendulum-v1")
+    env_kwargs: dict = doc(
+        "keyword arguments of the env's constructor, as gymnasium.make(env, **env_kwargs) takes them "
+        "(+env_kwargs.NAME=VALUE); the workers, the evaluation and a trained policy's export all make the env with them",
+        factory=dict,
+    )
     seed: int = doc("random seed of the learner, workers and evaluation", 0)
     total_frames: int = doc("environment frames to collect", 12_000)
     init_random_frames: int = doc("uniform random frames before learning starts", 1_000)
@@ -211,7 +216,7 @@ def compose(overrides: list[str], base: Path | None = None) -> TrainConfig:
             # option from configs/algo/ reaches Hydra untyped, holding only the fields it sets.
             fields = [o for o in overrides if o.lstrip("+").startswith("algo.")]
             with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-                cfg = hydra_compose("config", overrides=[o for o in overrides if o not in fields])
+                cfg = hydra_compose("config", overrides=[_added(o) for o in overrides if o not in fields])
             cfg = OmegaConf.merge(schema, cfg)
             cfg.algo = _typed_algo(cfg.algo)
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([o.lstrip("+") for o in fields]))
@@ -359,14 +364,28 @@ def _check_saved_imports(saved, base: Path, overrides: list[str]) -> None:
 
 
 def _check_buffer_settings_kept(saved, cfg) -> None:
-    """A resume keeps what the stored transitions were made with: the discount inside n-step
-    returns, and the exponent and offset inside the stored priorities."""
-    kept = (["algo.gamma"] if saved.replay.n_step > 1 else []) + (["replay.alpha", "replay.eps"] if saved.replay.prioritized else [])
-    for key in kept:
+    """A resume keeps what the stored transitions were made with: the env and its arguments, the
+    discount inside n-step returns, and the exponent and offset inside the stored priorities."""
+    held = {"env": "transitions", "env_kwargs": "transitions"}
+    if saved.replay.n_step > 1:
+        held["algo.gamma"] = "returns"
+    if saved.replay.prioritized:
+        held.update({"replay.alpha": "priorities", "replay.eps": "priorities"})
+    for key, what in held.items():
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before != after:
-            raise ConfigError(f"{key}: the run's buffer holds {'returns' if key == 'algo.gamma' else 'priorities'} made "
-                              f"with {before}; resume keeps it (got {after})")
+            raise ConfigError(f"{key}: the run's buffer holds {what} made with {before}; resume keeps it (got {after})")
+
+
+#: The fields that hold any keys (a constructor's keyword arguments): ``env_kwargs.NAME=VALUE``
+#: adds NAME, with or without Hydra's ``+``.
+OPEN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.type == "dict")
+
+
+def _added(override: str) -> str:
+    """``override``, as Hydra's add-or-set (``++``) where it sets a key of an open field."""
+    key = override.lstrip("+").partition("=")[0]
+    return f"++{override.lstrip('+')}" if key.partition(".")[0] in OPEN_FIELDS and "." in key else override
 
 
 def _plain(overrides: list[str]) -> list[str]:

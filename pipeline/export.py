@@ -96,7 +96,7 @@ def held_out_observations(run: TrainedRun, n: int) -> tuple[torch.Tensor, str]:
         stored = torch.empty(0, run.info.obs_dim)
     if len(stored) >= n:
         return stored, "replay buffer"
-    env = make_env(run.cfg.env)
+    env = make_env(run.cfg.env, env_kwargs=run.cfg.env_kwargs)
     try:
         env.set_seed(run.cfg.seed + 30_000)
         with torch.random.fork_rng(devices=[]):
@@ -152,6 +152,7 @@ def _sidecar(run: TrainedRun, policy: Policy, format: str, out: Path, tmp: Path,
         "file": out.name,
         "sha256": _sha256(tmp),
         "env": run.cfg.env,
+        "env_kwargs": dict(run.cfg.env_kwargs),
         "algo": run.cfg.algo.name,
         "policy": ALGORITHMS[run.cfg.algo.name].policy,
         "input": {"name": "observation", "dtype": "float32", "shape": ["batch", *policy.observation_shape]},

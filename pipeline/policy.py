@@ -87,7 +87,7 @@ def load_run(run_dir: str | Path, checkpoint: str | Path | None = None, imports:
     except ValueError as err:
         raise RunError(f"{command}: checkpoint {loaded.path}: {err}") from None
     try:
-        info = inspect_env(cfg.env)
+        info = inspect_env(cfg.env, cfg.env_kwargs)
     except EnvError as err:
         raise RunError(str(err)) from None
     learner = make_learner(cfg, make_loss(cfg, info))

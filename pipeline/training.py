@@ -75,7 +75,7 @@ def train(cfg: TrainConfig) -> dict:
     with start_method(cfg.collector.start_method) if process else contextlib.nullcontext():
         if process:
             warm_up(cfg.collector.start_method)  # its imports run while the learner builds its parts
-        info = inspect_env(cfg.env)
+        info = inspect_env(cfg.env, cfg.env_kwargs)
         for said in (getattr(cfg, "preset_choice", ""), getattr(cfg, "machine_choice", "")):
             if said:
                 log.info(said)
@@ -161,7 +161,7 @@ class TrainingRun:
             priorities=dict(alpha=replay.alpha, beta=replay.beta, eps=replay.eps) if replay.prioritized else None,
         )
         if replay.prioritized:
-            check_writes_priority(self.learner.loss, probe_batch(cfg.env))
+            check_writes_priority(self.learner.loss, probe_batch(cfg.env, cfg.env_kwargs))
         self.sampler = BatchesAhead(self.replay_buffer, cfg.algo.batch_size, self.learner.device)
         self.progress, self.lost_on_resume = Progress(), 0
         if resumed is not None:
@@ -178,7 +178,7 @@ class TrainingRun:
             workers=cfg.collector.workers, frames_per_batch=cfg.collector.frames_per_batch,
             frames=self.progress.frames, updates=self.learner.updates,
         )
-        eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg))
+        eval_env = make_env(cfg.env, cfg.eval_episodes, render=_video_render(cfg), env_kwargs=cfg.env_kwargs)
         logger = TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
         shutil.rmtree(run_dir / "faults", ignore_errors=True)
         (run_dir / "faults").mkdir()
@@ -257,7 +257,7 @@ class TrainingRun:
         workers = start_workers(
             cfg.collector.backend, cfg.env, self.publisher.policy, self.replay_buffer, self.limiter.gate, shape,
             fault_dir=self.run_dir / "faults", timeout=cfg.collector.timeout_s, batch_timeout=cfg.collector.batch_timeout_s,
-            finished=self._release_when_all_in, cpus_per_worker=cfg.ray.cpus_per_worker,
+            finished=self._release_when_all_in, cpus_per_worker=cfg.ray.cpus_per_worker, env_kwargs=cfg.env_kwargs,
         )
         self.tuner.apply()
         return workers
@@ -467,7 +467,7 @@ def _video_render(cfg: TrainConfig) -> Render | None:
         return None
     try:
         require_extra("moviepy", "PIL")
-        check_renders(cfg.env, TENSORBOARD_SIZE)
+        check_renders(cfg.env, TENSORBOARD_SIZE, cfg.env_kwargs)
     except VideoError as err:
         raise ConfigError(f"logger.{err}") from None  # "logger.video: ..."
     return Render(TENSORBOARD_SIZE)
@@ -488,10 +488,10 @@ def _restore(checkpoint: Checkpoint, learner, replay_buffer, publisher: WeightPu
     return progress
 
 
-def probe_batch(env_id: str, frames: int = 4):
+def probe_batch(env_id: str, env_kwargs: dict | None = None, frames: int = 4):
     """A few transitions of random actions, shaped as the workers store them; the run's random
     streams are left as they were."""
-    env = make_env(env_id)
+    env = make_env(env_id, env_kwargs=env_kwargs)
     try:
         with torch.random.fork_rng(devices=[]):
             return env.rollout(frames, break_when_any_done=False)

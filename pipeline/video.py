@@ -36,8 +36,8 @@ def require_extra(*modules: str) -> None:
             raise VideoError(f"video: {module} is missing (for {VIDEO_EXTRA[module]}): pip install 'offpolicy[video]'")
 
 
-def check_renders(env_id: str, size: tuple[int, int] | None = None) -> None:
-    """One frame of ``env_id`` rendered offscreen, or ``VideoError`` saying why not.
+def check_renders(env_id: str, size: tuple[int, int] | None = None, env_kwargs: dict | None = None) -> None:
+    """One frame of ``env_id`` (made with ``env_kwargs``) rendered offscreen, or ``VideoError`` saying why not.
 
     Without a display, sets ``MUJOCO_GL=egl`` where unset (gymnasium would try GLFW first, which
     needs one) and SDL's drivers to its dummy ones (classic control draws with pygame).
@@ -46,7 +46,7 @@ def check_renders(env_id: str, size: tuple[int, int] | None = None) -> None:
         for name, value in (("MUJOCO_GL", "egl"), ("SDL_VIDEODRIVER", "dummy"), ("SDL_AUDIODRIVER", "dummy")):
             os.environ.setdefault(name, value)
     try:
-        env = Render(size).make(env_id)
+        env = Render(size).make(env_id, env_kwargs)
     except gym.error.Error as err:
         raise VideoError(f"video: {env_id!r} has no rgb_array render mode ({str(err).splitlines()[0]})") from None
     if "rgb_array" not in env.metadata.get("render_modes", []):

@@ -301,6 +301,9 @@ def test_the_sb3_peer_takes_the_settings_of_offpolicy_s_run():
     assert hopper["sac"]["learning_rate"] == 1e-3 and hopper["sac"]["ent_coef"] == 0.2  # the preset's
     assert hopper["sac"]["learning_starts"] == 10_000 and hopper["sac"]["batch_size"] == 256
     assert hopper["sac"]["policy_kwargs"] == {"net_arch": [256, 256], "n_critics": 2}
+    assert "env_kwargs" not in hopper  # a peer run made before env_kwargs existed keeps its settings
+    ant = spec(compose(["env=Ant-v5", "+env_kwargs.include_cfrc_ext_in_observation=false"]))
+    assert ant["env_kwargs"] == {"include_cfrc_ext_in_observation": False}
     default = spec(compose(["algo.target_entropy=-2", "algo.width=64", "algo.depth=3"]))
     assert default["sac"]["ent_coef"] == "auto_1.0" and default["sac"]["target_entropy"] == -2
     assert default["sac"]["policy_kwargs"]["net_arch"] == [64, 64, 64]

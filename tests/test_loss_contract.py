@@ -9,9 +9,8 @@ import inspect
 import pytest
 import torch
 import torchrl.objectives as trl
-from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer
-from torchrl.modules import Actor, ValueOperator
+from torchrl.modules import Actor
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
 from losses import BatchError, DDPGLoss, SACLoss, TD3Loss, make_deterministic_actor, make_qvalue, make_tanh_normal_actor

@@ -102,9 +102,11 @@ def _main(argv: list[str]) -> int:
                 try:
                     cfg = _config(env, algo, seeds_of(env)[0], args.frames or spec["frames"], out,
                                   _overrides(spec, algo, args.overrides))
+                    if cfg.env_kwargs:
+                        inspect_env(env, cfg.env_kwargs)
                     if args.peer:
                         sb3_peer.spec(cfg)
-                except (ConfigError, sb3_peer.PeerError) as err:
+                except (ConfigError, EnvError, sb3_peer.PeerError) as err:
                     parser.error(f"{env}, algo={algo}: {err}")
     results = []
     for env in envs:

@@ -48,7 +48,8 @@ def spec(cfg) -> dict:
     if cfg.utd_ratio != round(cfg.utd_ratio) or cfg.utd_ratio < 1:
         raise PeerError(f"--peer sb3: utd_ratio={cfg.utd_ratio} is not a whole number of gradient steps a frame")
     return {
-        "env": cfg.env, "seed": cfg.seed, "frames": cfg.total_frames,
+        "env": cfg.env, **({"env_kwargs": dict(cfg.env_kwargs)} if cfg.env_kwargs else {}),
+        "seed": cfg.seed, "frames": cfg.total_frames,
         "eval_every": cfg.eval_every, "eval_episodes": cfg.eval_episodes,
         "sac": {
             "learning_rate": a.lr, "buffer_size": min(cfg.replay.capacity, cfg.total_frames),
@@ -93,12 +94,12 @@ def same_settings(run_dir: Path, settings: dict) -> bool:
         return False
 
 
-def _evaluate(model, env_id: str, episodes: int, seed: int) -> float:
+def _evaluate(model, env_id: str, env_kwargs: dict, episodes: int, seed: int) -> float:
     """The mean return of ``episodes`` deterministic episodes, side by side, env i seeded seed + i."""
     import gymnasium as gym
     import numpy as np
 
-    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(episodes)])
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, **env_kwargs) for _ in range(episodes)])
     obs, _ = envs.reset(seed=seed)
     returns, running = np.zeros(episodes), np.ones(episodes, dtype=bool)
     while running.any():
@@ -124,7 +125,8 @@ def _main(run_dir: Path, parent: int) -> int:
         return 2
     import gymnasium as gym
 
-    model = SAC("MlpPolicy", gym.make(settings["env"]), verbose=0, device="cpu", **settings["sac"])
+    env_kwargs = settings.get("env_kwargs", {})
+    model = SAC("MlpPolicy", gym.make(settings["env"], **env_kwargs), verbose=0, device="cpu", **settings["sac"])
     model.set_logger(Logger(folder=None, output_formats=[]))  # its default leaves a folder in /tmp
     eval_seed = settings["seed"] + 10_000  # apart from the training env's seed, as offpolicy's evaluation
     curve, start, frames = [], time.perf_counter(), 0
@@ -132,7 +134,7 @@ def _main(run_dir: Path, parent: int) -> int:
         steps = min(settings["eval_every"], settings["frames"] - frames)
         model.learn(steps, reset_num_timesteps=frames == 0)
         frames += steps
-        curve.append((frames, _evaluate(model, settings["env"], settings["eval_episodes"], eval_seed),
+        curve.append((frames, _evaluate(model, settings["env"], env_kwargs, settings["eval_episodes"], eval_seed),
                       time.perf_counter() - start))
         (run_dir / "eval_curve.json").write_text(json.dumps(curve))
     wall = time.perf_counter() - start
