@@ -153,6 +153,8 @@ class ProcessWorkers:
         self.collector, self.fault_dir, self.batch_timeout = collector, fault_dir, batch_timeout
         self.finished, self.write_lock, self.gate, self.timeout = finished, write_lock, gate, timeout
         self.num_workers = collector.num_workers
+        # Each worker's pid, read while they run: TorchRL's clean-up closes a process, and its pid goes with it.
+        self.pids = [proc.pid for proc in collector.procs]
 
     def batches(self):
         try:
@@ -161,28 +163,31 @@ class ProcessWorkers:
             raise self._blocker_of(failure) or failure from None
 
     def _blocker_of(self, failure: WorkerFailure) -> WorkerFailure | None:
-        """The live worker holding the buffer's write lock, when the worker that died had waited
-        on it: a worker SIGSTOPped mid-write hangs, and its peer's extend gives up after
-        ``collector.timeout_s`` and exits, before the learner next needs the lock."""
-        holder = self.write_lock.holder if self.write_lock is not None else 0
-        pids = self._pids()
-        if not holder or failure.worker < 0 or failure.fault is not None or holder not in pids:
+        """The worker that has held the buffer's write lock for over ``timeout`` s, when another
+        failure came first: a worker SIGSTOPped mid-write hangs, its peer's extend gives up after
+        ``collector.timeout_s`` and exits, and TorchRL's clean-up then kills the stopped one, so
+        the first dead worker is a waiter or the writer killed by that clean-up. An env's own
+        fault report is its own cause."""
+        if failure.fault is not None:
             return None
-        worker = pids.index(holder)
-        if worker == failure.worker or not self.collector.procs[worker].is_alive():
+        return self._write_blocker()
+
+    def _write_blocker(self) -> WorkerFailure | None:
+        holder = self.write_lock.held_too_long(self.timeout) if self.write_lock is not None else 0
+        if holder not in self.pids:
             return None
-        return WorkerFailure(worker, f"blocked the replay buffer (worker {failure.worker} {failure.reason} "
-                                     "waiting for the write lock it holds)")
+        return WorkerFailure(self.pids.index(holder), f"held the replay buffer's write lock for over {self.timeout:g} s "
+                                                      f"(pid {holder}, stopped or hung mid-write), holding up the other workers")
 
     def _stuck(self) -> WorkerFailure | None:
-        """The worker that has held the insert gate's lock for over ``timeout`` s: stopped inside
-        a claim, it holds up every other worker's next claim, and no batch would come."""
+        """The worker that has held the insert gate's lock, or the buffer's write lock, for over
+        ``timeout`` s: stopped inside a claim or a write, it holds up every other worker, and no
+        batch would come."""
         holder = self.gate.held_too_long(self.timeout) if self.gate is not None else 0
-        pids = self._pids()
-        if not holder or holder not in pids:
-            return None
-        return WorkerFailure(pids.index(holder), f"held the insert gate's lock for over {self.timeout:g} s "
-                                                 "(stopped or hung inside a claim), holding up the other workers")
+        if holder in self.pids:
+            return WorkerFailure(self.pids.index(holder), f"held the insert gate's lock for over {self.timeout:g} s "
+                                                          "(stopped or hung inside a claim), holding up the other workers")
+        return self._write_blocker()
 
     def push(self, weights) -> None:
         push_weights(self.collector, weights, self.fault_dir)
@@ -195,14 +200,12 @@ class ProcessWorkers:
         try:
             return fn()
         except WriteLockLost as lost:
+            blocker = self._write_blocker()  # before a peer that gave up waiting on it is seen dead
+            if blocker is not None:
+                raise blocker from None
             self.check()
-            pids = self._pids()
-            worker = pids.index(lost.pid) if lost.pid in pids else -1
+            worker = self.pids.index(lost.pid) if lost.pid in self.pids else -1
             raise WorkerFailure(worker, f"blocked the replay buffer ({lost})") from None
-
-    def _pids(self) -> list[int | None]:
-        """Each worker's pid; None for one TorchRL has closed (its pid is gone with it)."""
-        return [None if proc._closed else proc.pid for proc in self.collector.procs]
 
     def kill(self) -> None:
         """SIGKILL every worker still alive: before a restart, so that TorchRL's shutdown never

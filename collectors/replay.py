@@ -35,6 +35,7 @@ class OwnedLock:
     def __init__(self, timeout: float):
         self._lock = multiprocessing.Lock()
         self._owner = multiprocessing.Value("i", 0, lock=False)
+        self._since = multiprocessing.Value("d", 0.0, lock=False)  # time.monotonic(): one clock for every process
         self.timeout = timeout
         self.learner_pid = os.getpid()  # it holds the lock through a checkpoint: never a hang
 
@@ -48,6 +49,7 @@ class OwnedLock:
                 raise WriteLockLost(
                     f"the replay buffer's write lock has been held by pid {owner or '?'} for over {self.timeout:g} s", owner
                 )
+        self._since.value = time.monotonic()
         self._owner.value = os.getpid()
         return self
 
@@ -59,6 +61,15 @@ class OwnedLock:
     def holder(self) -> int:
         """The pid that holds the lock, 0 when it is free."""
         return self._owner.value
+
+    def held_too_long(self, timeout: float) -> int:
+        """The pid that has held the lock for over ``timeout`` s (a writer stopped or hung
+        mid-write, or killed since), 0 if none; the learner, which holds it through a
+        checkpoint, never counts."""
+        owner, since = self._owner.value, self._since.value
+        if not owner or owner == self.learner_pid or time.monotonic() - since <= timeout:
+            return 0
+        return owner
 
 
 def _alive(pid: int) -> bool:

@@ -100,6 +100,35 @@ class GateStopPendulum(PendulumEnv):
 gym.register("GateStopPendulum-v0", entry_point=GateStopPendulum, max_episode_steps=200)
 
 
+class WriteStopPendulum(PendulumEnv):
+    """Pendulum whose worker, at ``FAULT_STEP`` (once: ``FAULT_ONCE``, into which it writes the
+    time), takes the replay buffer's write lock as its extend does and SIGSTOPs itself holding
+    it: a worker stopped mid-write."""
+
+    steps = 0
+
+    def step(self, action):
+        import gc
+        import multiprocessing
+        import signal
+        from pathlib import Path
+
+        from collectors.replay import OwnedLock
+
+        out = super().step(action)
+        self.steps += 1
+        at_step = int(os.environ.get("FAULT_STEP", "300"))
+        if self.steps == at_step and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
+            (lock,) = [o for o in gc.get_objects() if isinstance(o, OwnedLock)]  # the worker's buffer's, unpickled
+            with lock:
+                Path(os.environ["FAULT_ONCE"]).write_text(f"{time.time()} {os.getpid()}")
+                os.kill(os.getpid(), signal.SIGSTOP)
+        return out
+
+
+gym.register("WriteStopPendulum-v0", entry_point=WriteStopPendulum, max_episode_steps=200)
+
+
 class HangOnClosePendulum(PendulumEnv):
     """Pendulum whose ``close()`` in a worker process never returns: the worker cannot stop."""
 

@@ -213,13 +213,13 @@ def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_pat
         proc.start()
     waiter.join(30)
     lock = OwnedLock(timeout=5)
-    lock._owner.value = writer.pid  # as the stopped writer left it
+    lock._owner.value, lock._since.value = writer.pid, time.monotonic() - 6  # as the stopped writer left it
     try:
         workers = ProcessWorkers(_CleanUpFailed([writer, waiter]), tmp_path, batch_timeout=10, write_lock=lock)
         with pytest.raises(WorkerFailure) as failure:
             next(iter(workers.batches()))
         assert failure.value.worker == 0, failure.value
-        assert "blocked the replay buffer" in failure.value.reason and "worker 1 exited with code 1" in failure.value.reason
+        assert failure.value.reason.startswith(f"held the replay buffer's write lock for over 5 s (pid {writer.pid}, ")
     finally:
         writer.kill()
         writer.join(10)
@@ -241,6 +241,24 @@ def test_a_worker_stopped_inside_a_claim_is_named_and_the_run_finishes(tmp_path,
     assert "held the insert gate's lock for over 5 s" in failure["reason"] and failure["worker"] in (0, 1), failure
     stopped_at = float(once.read_text())
     assert stopped_at + 5 < failure["detected_at"] < stopped_at + 5 + 20, failure
+
+
+def test_a_worker_stopped_mid_write_is_named_and_the_run_finishes(tmp_path, monkeypatch):
+    """A worker SIGSTOPped while it held the replay buffer's write lock, in a real run: its peer's
+    next extend gives up after collector.timeout_s and exits, and TorchRL's clean-up kills the
+    stopped one. The failure named the peer ("exited with code 1") or the stopped one as "killed
+    by SIGKILL", whichever TorchRL's clean-up left first; it now names the stopped one as the
+    holder of the lock, and the restarted run finishes with every frame."""
+    once = tmp_path / "once"
+    monkeypatch.setenv("FAULT_STEP", "150")
+    monkeypatch.setenv("FAULT_ONCE", str(once))
+    summary = run(tmp_path, "env=fault_envs:WriteStopPendulum-v0", *SHORT, "collector.workers=2",
+                  "collector.envs_per_worker=1", "collector.timeout_s=5")
+    assert summary["frames"] >= 1600 and summary["worker_restarts"] == 1, summary
+    (failure,) = summary["worker_failures"]
+    stopped_at, pid = once.read_text().split()
+    assert failure["reason"].startswith(f"held the replay buffer's write lock for over 5 s (pid {pid}, "), failure
+    assert failure["worker"] in (0, 1) and float(stopped_at) + 5 < failure["detected_at"] < float(stopped_at) + 5 + 20, failure
 
 
 def kill_one_worker_and_finish(tmp_path: Path, kill_at: int, sig=signal.SIGKILL, total: int = 2000, within: float = 5,
