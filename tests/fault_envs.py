@@ -71,59 +71,56 @@ class StartupFaultPendulum(PendulumEnv):
 gym.register("StartupFaultPendulum-v0", entry_point=StartupFaultPendulum, max_episode_steps=200)
 
 
-class GateStopPendulum(PendulumEnv):
+class StopHoldingPendulum(PendulumEnv):
     """Pendulum whose worker, at ``FAULT_STEP`` (once: ``FAULT_ONCE``, into which it writes the
-    time), takes the run's insert-gate lock as a claim does (``FAULT_GATE``: the gate's state
-    file) and SIGSTOPs itself holding it: a worker stopped inside a claim."""
+    time and its pid), takes the lock ``held()`` gives and SIGSTOPs itself holding it."""
 
     steps = 0
+
+    def held(self):
+        raise NotImplementedError
 
     def step(self, action):
         import multiprocessing
         import signal
         from pathlib import Path
 
-        from collectors.rate_limiter import InsertGate
-
         out = super().step(action)
         self.steps += 1
         at_step = int(os.environ.get("FAULT_STEP", "300"))
         if self.steps == at_step and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
-            gate = object.__new__(InsertGate)  # the worker's own gate, as unpickled in it
-            gate.__dict__.update(path=Path(os.environ["FAULT_GATE"]), frames_per_batch=0, _state=None)
-            with gate.locked():
-                Path(os.environ["FAULT_ONCE"]).write_text(str(time.time()))
+            with self.held():
+                Path(os.environ["FAULT_ONCE"]).write_text(f"{time.time()} {os.getpid()}")
                 os.kill(os.getpid(), signal.SIGSTOP)
         return out
+
+
+class GateStopPendulum(StopHoldingPendulum):
+    """Stopped inside a claim: holding the run's insert-gate lock (``FAULT_GATE``: the gate's state file)."""
+
+    def held(self):
+        from pathlib import Path
+
+        from collectors.rate_limiter import InsertGate
+
+        gate = object.__new__(InsertGate)  # the worker's own gate, as unpickled in it
+        gate.__dict__.update(path=Path(os.environ["FAULT_GATE"]), frames_per_batch=0, _state=None)
+        return gate.locked()
 
 
 gym.register("GateStopPendulum-v0", entry_point=GateStopPendulum, max_episode_steps=200)
 
 
-class WriteStopPendulum(PendulumEnv):
-    """Pendulum whose worker, at ``FAULT_STEP`` (once: ``FAULT_ONCE``, into which it writes the
-    time), takes the replay buffer's write lock as its extend does and SIGSTOPs itself holding
-    it: a worker stopped mid-write."""
+class WriteStopPendulum(StopHoldingPendulum):
+    """Stopped mid-write: holding the replay buffer's write lock, as its extend does."""
 
-    steps = 0
-
-    def step(self, action):
+    def held(self):
         import gc
-        import multiprocessing
-        import signal
-        from pathlib import Path
 
         from collectors.replay import OwnedLock
 
-        out = super().step(action)
-        self.steps += 1
-        at_step = int(os.environ.get("FAULT_STEP", "300"))
-        if self.steps == at_step and multiprocessing.parent_process() is not None and FaultyPendulum._my_turn():
-            (lock,) = [o for o in gc.get_objects() if isinstance(o, OwnedLock)]  # the worker's buffer's, unpickled
-            with lock:
-                Path(os.environ["FAULT_ONCE"]).write_text(f"{time.time()} {os.getpid()}")
-                os.kill(os.getpid(), signal.SIGSTOP)
-        return out
+        (lock,) = [o for o in gc.get_objects() if isinstance(o, OwnedLock)]  # the worker's buffer's, unpickled
+        return lock
 
 
 gym.register("WriteStopPendulum-v0", entry_point=WriteStopPendulum, max_episode_steps=200)

@@ -239,7 +239,7 @@ def test_a_worker_stopped_inside_a_claim_is_named_and_the_run_finishes(tmp_path,
     assert summary["frames"] >= 1600 and summary["worker_restarts"] == 1, summary
     failure = summary["worker_failures"][0]
     assert "held the insert gate's lock for over 5 s" in failure["reason"] and failure["worker"] in (0, 1), failure
-    stopped_at = float(once.read_text())
+    stopped_at = float(once.read_text().split()[0])
     assert stopped_at + 5 < failure["detected_at"] < stopped_at + 5 + 20, failure
 
 
