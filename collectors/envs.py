@@ -271,8 +271,10 @@ def inspect_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Env
     and a Box action space.
 
     ``package.module:EnvName-v0`` imports the module that registers the env first, as
-    ``gymnasium.make`` does. An argument the env's constructor does not take is named before
-    the env is made; one it takes with a value it cannot use, by a reset and a step.
+    ``gymnasium.make`` does. An argument that a constructor without ``**kwargs`` does not take
+    is named before the env is made (one passed on through ``**kwargs``, as MuJoCo's envs do, is
+    refused by ``gymnasium.make`` in its own words); a value the env cannot use, by a reset and a
+    step. ``max_episode_steps`` is ``gymnasium.make``'s own, and the step limit the run reads.
     """
     env_kwargs = dict(env_kwargs or {})
     module, _, name = env_id.rpartition(":")
@@ -301,6 +303,7 @@ def inspect_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Env
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     try:
         obs_space, act_space = probe.observation_space, probe.action_space
+        max_episode_steps = probe.spec.max_episode_steps if probe.spec is not None else spec.max_episode_steps
         if env_kwargs:
             _step_once(env_id, probe, env_kwargs)
     finally:
@@ -316,12 +319,20 @@ def inspect_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> Env
         action_spec = env.action_spec
     finally:
         env.close()
-    return EnvInfo(env_id, int(obs_space.shape[0]), action_spec, spec.max_episode_steps)
+    return EnvInfo(env_id, int(obs_space.shape[0]), action_spec, max_episode_steps)
+
+
+#: ``gymnasium.make``'s own arguments, not the constructor's
+MAKE_ARGUMENTS = ("max_episode_steps", "disable_env_checker")
 
 
 def _check_arguments(env_id: str, spec, env_kwargs: dict) -> None:
     """``EnvError`` naming the first of ``env_kwargs`` that the env's constructor does not take
-    (one that takes ``**kwargs`` takes any)."""
+    (one that takes ``**kwargs`` takes any), and ``render_mode``, which the evaluation's videos
+    choose."""
+    if "render_mode" in env_kwargs:
+        raise EnvError("env_kwargs.render_mode: the videos choose it (logger.video=true, offpolicy eval --video)")
+    env_kwargs = {k: v for k, v in env_kwargs.items() if k not in MAKE_ARGUMENTS}
     if not env_kwargs or not isinstance(spec.entry_point, str):
         return
     try:

@@ -15,7 +15,7 @@ from torchrl.data import ReplayBuffer
 
 from collectors.envs import CollectionShape, WorkerSpec, env_factory, reads_episode_starts
 from collectors.nstep import NStepReturns
-from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, push_weights, supervised
+from collectors.supervisor import BoundedWeightSync, WorkerFailure, check_workers, exit_of, push_weights, supervised
 from collectors.errors import WriteLockLost
 from collectors.warm import wait_ready, warm_up
 
@@ -163,21 +163,26 @@ class ProcessWorkers:
             raise self._blocker_of(failure) or failure from None
 
     def _blocker_of(self, failure: WorkerFailure) -> WorkerFailure | None:
-        """The worker that has held the buffer's write lock for over ``timeout`` s, when another
-        failure came first: a worker SIGSTOPped mid-write hangs, its peer's extend gives up after
-        ``collector.timeout_s`` and exits, and TorchRL's clean-up then kills the stopped one, so
-        the first dead worker is a waiter or the writer killed by that clean-up. An env's own
-        fault report is its own cause."""
+        """The holder of the buffer's write lock, when it caused ``failure``: a worker SIGSTOPped
+        mid-write hangs, its peer's extend gives up after ``collector.timeout_s`` and exits, and
+        TorchRL's clean-up then kills the stopped one, so the first dead worker is a waiter, or
+        the writer killed by that clean-up. An env's own fault report is its own cause."""
         if failure.fault is not None:
             return None
         return self._write_blocker()
 
     def _write_blocker(self) -> WorkerFailure | None:
-        holder = self.write_lock.held_too_long(self.timeout) if self.write_lock is not None else 0
+        """The worker holding the buffer's write lock, where it holds up the others: it has held
+        it for over ``timeout`` s (stopped, hung, or killed since), or it died holding it (named
+        by its own exit, not the peer that then gave up waiting)."""
+        holder = self.write_lock.holder if self.write_lock is not None else 0
         if holder not in self.pids:
             return None
-        return WorkerFailure(self.pids.index(holder), f"held the replay buffer's write lock for over {self.timeout:g} s "
-                                                      f"(pid {holder}, stopped or hung mid-write), holding up the other workers")
+        worker = self.pids.index(holder)
+        if self.write_lock.held_too_long(self.timeout) == holder:
+            return WorkerFailure(worker, f"held the replay buffer's write lock for over {self.timeout:g} s (pid {holder}: "
+                                         "stopped, hung or killed mid-write), holding up the other workers")
+        return exit_of(self.collector, self.fault_dir, worker)
 
     def _stuck(self) -> WorkerFailure | None:
         """The worker that has held the insert gate's lock, or the buffer's write lock, for over
@@ -186,7 +191,7 @@ class ProcessWorkers:
         holder = self.gate.held_too_long(self.timeout) if self.gate is not None else 0
         if holder in self.pids:
             return WorkerFailure(self.pids.index(holder), f"held the insert gate's lock for over {self.timeout:g} s "
-                                                          "(stopped or hung inside a claim), holding up the other workers")
+                                                          f"(pid {holder}: stopped or hung inside a claim), holding up the other workers")
         return self._write_blocker()
 
     def push(self, weights) -> None:

@@ -40,12 +40,15 @@ class OwnedLock:
         self.learner_pid = os.getpid()  # it holds the lock through a checkpoint: never a hang
 
     def __enter__(self):
-        deadline = time.monotonic() + self.timeout
+        # A hang is the holder's time, not this wait's: behind a long checkpoint of the
+        # learner's, the worker that takes the lock next has its own ``timeout``.
+        start = time.monotonic()
         while not self._lock.acquire(timeout=0.2):
             owner = self.holder
             if owner and not _alive(owner):
                 raise WriteLockLost(f"the replay buffer's write lock is held by pid {owner}, which is gone", owner)
-            if owner != self.learner_pid and time.monotonic() > deadline:
+            held_since = self._since.value if owner else start  # no owner yet: taken an instant ago
+            if owner != self.learner_pid and time.monotonic() - held_since > self.timeout:
                 raise WriteLockLost(
                     f"the replay buffer's write lock has been held by pid {owner or '?'} for over {self.timeout:g} s", owner
                 )

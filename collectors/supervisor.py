@@ -54,12 +54,20 @@ def find_failure(collector, fault_dir: Path) -> WorkerFailure | None:
     TorchRL closes the healthy workers it terminates after a failure, so a closed process
     is not the culprit.
     """
-    for worker, proc in enumerate(getattr(collector, "procs", [])):
-        if proc._closed or proc.exitcode is None:
-            continue
-        faults = read_faults(fault_dir, worker)
-        return WorkerFailure(worker, describe_exit(proc.exitcode), faults[-1] if faults else None)
+    for worker in range(len(getattr(collector, "procs", []))):
+        failure = exit_of(collector, fault_dir, worker)
+        if failure is not None:
+            return failure
     return None
+
+
+def exit_of(collector, fault_dir: Path, worker: int) -> WorkerFailure | None:
+    """How worker ``worker`` died, with its fault report; None while it runs (or once TorchRL closed it)."""
+    proc = collector.procs[worker]
+    if proc._closed or proc.exitcode is None:
+        return None
+    faults = read_faults(fault_dir, worker)
+    return WorkerFailure(worker, describe_exit(proc.exitcode), faults[-1] if faults else None)
 
 
 class _NoBatch(Exception):

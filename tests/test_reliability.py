@@ -188,6 +188,30 @@ def test_a_lock_left_by_a_killed_process_raises_instead_of_hanging():
     assert time.monotonic() - start < 2
 
 
+def _wait_and_hold(lock: OwnedLock, ready, seconds: float) -> None:
+    ready.set()
+    with lock:
+        time.sleep(seconds)
+
+
+def test_a_wait_behind_a_long_checkpoint_counts_the_holders_time_only():
+    """The learner holds the lock through a checkpoint, for longer than the timeout, while two
+    workers wait to write; the one that writes second waited longer than the timeout, but
+    behind a checkpoint and a write of less than the timeout each: no hang."""
+    context = multiprocessing.get_context("spawn")
+    lock = OwnedLock(timeout=1.0)
+    ready = [context.Event() for _ in range(2)]
+    writers = [context.Process(target=_wait_and_hold, args=(lock, r, 0.6)) for r in ready]
+    with lock:  # the learner's checkpoint
+        for writer in writers:
+            writer.start()
+        assert all(r.wait(60) for r in ready)
+        time.sleep(1.5)
+    for writer in writers:
+        writer.join(30)
+    assert [w.exitcode for w in writers] == [0, 0]
+
+
 class _CleanUpFailed:
     """A collector whose iterator fails as TorchRL 0.14.1's does when a worker died beside a
     SIGSTOPped one: its clean-up SIGTERMs the stopped worker, then cannot close it."""
@@ -219,7 +243,7 @@ def test_a_worker_that_died_waiting_on_a_stopped_writer_names_the_writer(tmp_pat
         with pytest.raises(WorkerFailure) as failure:
             next(iter(workers.batches()))
         assert failure.value.worker == 0, failure.value
-        assert failure.value.reason.startswith(f"held the replay buffer's write lock for over 5 s (pid {writer.pid}, ")
+        assert failure.value.reason.startswith(f"held the replay buffer's write lock for over 5 s (pid {writer.pid}: ")
     finally:
         writer.kill()
         writer.join(10)
@@ -246,9 +270,8 @@ def test_a_worker_stopped_inside_a_claim_is_named_and_the_run_finishes(tmp_path,
 def test_a_worker_stopped_mid_write_is_named_and_the_run_finishes(tmp_path, monkeypatch):
     """A worker SIGSTOPped while it held the replay buffer's write lock, in a real run: its peer's
     next extend gives up after collector.timeout_s and exits, and TorchRL's clean-up kills the
-    stopped one. The failure named the peer ("exited with code 1") or the stopped one as "killed
-    by SIGKILL", whichever TorchRL's clean-up left first; it now names the stopped one as the
-    holder of the lock, and the restarted run finishes with every frame."""
+    stopped one: the failure names the stopped one as the lock's holder (not the peer's exit, nor
+    the clean-up's SIGKILL), and the restarted run finishes with every frame."""
     once = tmp_path / "once"
     monkeypatch.setenv("FAULT_STEP", "150")
     monkeypatch.setenv("FAULT_ONCE", str(once))
@@ -257,7 +280,7 @@ def test_a_worker_stopped_mid_write_is_named_and_the_run_finishes(tmp_path, monk
     assert summary["frames"] >= 1600 and summary["worker_restarts"] == 1, summary
     (failure,) = summary["worker_failures"]
     stopped_at, pid = once.read_text().split()
-    assert failure["reason"].startswith(f"held the replay buffer's write lock for over 5 s (pid {pid}, "), failure
+    assert failure["reason"].startswith(f"held the replay buffer's write lock for over 5 s (pid {pid}: "), failure
     assert failure["worker"] in (0, 1) and float(stopped_at) + 5 < failure["detected_at"] < float(stopped_at) + 5 + 20, failure
 
 
@@ -326,7 +349,8 @@ def test_hung_worker_never_blocks_the_learner(tmp_path):
     """
     summary = kill_one_worker_and_finish(tmp_path, kill_at=800, sig=signal.SIGSTOP, within=5 + 20, total=1600)
     reason = summary["worker_failures"][0]["reason"]
-    stopped_in_a_lock = "blocked the replay buffer" in reason or "held the insert gate's lock for over 5 s" in reason
+    stopped_in_a_lock = any(said in reason for said in ("blocked the replay buffer", "held the insert gate's lock for over 5 s",
+                                                        "held the replay buffer's write lock for over 5 s"))
     assert "did not acknowledge a weight push within 5 s" in reason or stopped_in_a_lock, reason
 
 

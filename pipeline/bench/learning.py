@@ -93,17 +93,12 @@ def _main(argv: list[str]) -> int:
         return compare([Path(f) for f in args.compare.split(",")], envs, out)
     if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
         for env in envs:
-            try:
-                inspect_env(env)
-            except EnvError as err:
-                parser.error(str(err))
             for algo in algos:
                 spec = grid["envs"][env]
                 try:
                     cfg = _config(env, algo, seeds_of(env)[0], args.frames or spec["frames"], out,
                                   _overrides(spec, algo, args.overrides))
-                    if cfg.env_kwargs:
-                        inspect_env(env, cfg.env_kwargs)
+                    inspect_env(env, cfg.env_kwargs)
                     if args.peer:
                         sb3_peer.spec(cfg)
                 except (ConfigError, EnvError, sb3_peer.PeerError) as err:
