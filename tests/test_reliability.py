@@ -198,7 +198,7 @@ def test_a_wait_behind_a_long_checkpoint_counts_the_holders_time_only():
     """The learner holds the lock through a checkpoint, for longer than the timeout, while two
     workers wait to write; the one that writes second waited longer than the timeout, but
     behind a checkpoint and a write of less than the timeout each: no hang."""
-    context = multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("fork")  # the target needs nothing of torch's
     lock = OwnedLock(timeout=1.0)
     ready = [context.Event() for _ in range(2)]
     writers = [context.Process(target=_wait_and_hold, args=(lock, r, 0.6)) for r in ready]
