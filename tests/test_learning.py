@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import json
 import re
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -340,3 +344,27 @@ def test_the_sb3_peer_trains_a_grid_that_compare_lays_beside_offpolicy_s(tmp_pat
     table = (tmp_path / "cmp" / "compare.md").read_text()
     assert "| Pendulum-v1 | sac | sb3 | 1 |" in table and "| Pendulum-v1 | sac | offpolicy | 1 |" in table
     assert (tmp_path / "cmp" / "compare-Pendulum-v1.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_a_peer_run_and_its_interpreter_even_from_the_background(tmp_path, sig):
+    """A command a shell starts in the background (``nohup ... &``) ignores SIGINT: the peer's
+    wait took no signal but SIGTERM's default, and SIGINT left the run going for hours."""
+    pytest.importorskip("stable_baselines3")
+    psutil = pytest.importorskip("psutil")
+    command = [sys.executable, "-m", "pipeline.cli", "learning", "--envs", "Pendulum-v1", "--seeds", "0",
+               "--frames", "100000", "--peer", "sb3", "--out", str(tmp_path), "eval_every=50000", "eval_episodes=2"]
+    proc = subprocess.Popen(command, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "Pendulum-v1" / "sac-seed0" / "peer.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)  # written as the peer's interpreter starts
+        time.sleep(1)
+        (peer,) = psutil.Process(proc.pid).children()
+        proc.send_signal(sig)
+        assert proc.wait(30) == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig]
+        assert not peer.is_running() or peer.status() == psutil.STATUS_ZOMBIE
+    finally:
+        proc.kill()
+        proc.wait()

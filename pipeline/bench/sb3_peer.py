@@ -65,15 +65,20 @@ def spec(cfg) -> dict:
 
 def run(run_dir: Path, settings: dict) -> int:
     """One peer run in its own interpreter, which dies with this one; its exit code (130 when
-    Ctrl-C stopped it)."""
+    Ctrl-C stopped it, 143 for SIGTERM, 129 for SIGHUP, as an offpolicy run's). The signals
+    are taken explicitly: a command started in the background by a shell ignores SIGINT."""
+    from pipeline.signals import StopSignals, Terminated
+
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / SPEC).write_text(json.dumps(settings, indent=2))
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     child = subprocess.Popen([sys.executable, "-m", "pipeline.bench.sb3_peer", str(run_dir), str(os.getpid())], env=env)
+    stop = StopSignals()
     try:
-        return child.wait()
-    except KeyboardInterrupt:
-        return 130
+        with stop:
+            return child.wait()
+    except (KeyboardInterrupt, Terminated):
+        return stop.code
     finally:
         if child.poll() is None:
             child.terminate()
