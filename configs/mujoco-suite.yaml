@@ -5,8 +5,8 @@
 # reads offpolicy's values and the references' off the curves of the mean over seeds at each step of `report_at`.
 # The references ran older env versions (v1 for the TD3 paper, v2-v4 for the others): v5 changed
 # the models' physics details, and Ant's observation of its contact forces differs (v4 left them
-# out by default; v5 observes them, 105 values in all), so a row compares across versions, as
-# each row's `references` says.
+# out by default; v5 observes them, 105 values in all; `+env_kwargs.include_cfrc_ext_in_observation=false`
+# leaves them out), so a row compares across versions, as each row's `references` says.
 seeds: [0, 1, 2]
 envs:
   Hopper-v5:
