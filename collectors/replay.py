@@ -47,8 +47,8 @@ class OwnedLock:
             owner = self.holder
             if owner and not _alive(owner):
                 raise WriteLockLost(f"the replay buffer's write lock is held by pid {owner}, which is gone", owner)
-            held_since = self._since.value if owner else start  # no owner yet: taken an instant ago
-            if owner != self.learner_pid and time.monotonic() - held_since > self.timeout:
+            unowned_too_long = not owner and time.monotonic() - start > self.timeout  # taken, its pid not yet set
+            if self.held_too_long(self.timeout) or unowned_too_long:
                 raise WriteLockLost(
                     f"the replay buffer's write lock has been held by pid {owner or '?'} for over {self.timeout:g} s", owner
                 )
