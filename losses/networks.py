@@ -29,20 +29,42 @@ def _action_dim(action_spec: Bounded) -> int:
     return int(action_spec.shape[-1])
 
 
+class ClampedLogSigma(nn.Module):
+    """(μ, log σ) → (μ, σ) with log σ clamped to [low, high] before exp, as the SAC paper's code
+    (and SB3's and Tianshou's, at [−20, 2]) bound the policy's spread: a σ with no upper bound can
+    meet the entropy term by widening u until tanh saturates."""
+
+    def __init__(self, low: float, high: float):
+        super().__init__()
+        self.low, self.high = float(low), float(high)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, log_sigma = x.chunk(2, dim=-1)
+        return loc, log_sigma.clamp(self.low, self.high).exp()
+
+
 def make_tanh_normal_actor(
-    obs_dim: int, action_spec: Bounded, width: int = 256, depth: int = 2
+    obs_dim: int,
+    action_spec: Bounded,
+    width: int = 256,
+    depth: int = 2,
+    log_sigma_bounds: tuple[float, float] | None = None,
 ) -> ProbabilisticActor:
     """SAC's policy π_θ(a|s): a Gaussian over u, squashed by tanh into the action bounds.
 
-    The network outputs (μ, log σ); ``NormalParamExtractor`` maps log σ to a positive scale.
+    The network outputs (μ, log σ). By default ``NormalParamExtractor`` maps log σ to a positive
+    scale with TorchRL's biased softplus (σ > 0.01, no upper bound); ``log_sigma_bounds`` clamps
+    log σ to [low, high] instead (``ClampedLogSigma``). Either holds no parameters, so a checkpoint
+    loads into both.
     ``rsample_and_log_prob`` on the distribution scores the pre-tanh u, so log π stays exact when
     tanh saturates (the Jacobian correction of Haarnoja et al. 2018, appendix C).
     """
     act_dim = _action_dim(action_spec)
-    net = nn.Sequential(
-        mlp(obs_dim, 2 * act_dim, width, depth),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
+    if log_sigma_bounds is None:
+        scale = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4)
+    else:
+        scale = ClampedLogSigma(*log_sigma_bounds)
+    net = nn.Sequential(mlp(obs_dim, 2 * act_dim, width, depth), scale)
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,

@@ -311,7 +311,9 @@ def test_the_sb3_peer_takes_the_settings_of_offpolicy_s_run():
     default = spec(compose(["algo.target_entropy=-2", "algo.width=64", "algo.depth=3"]))
     assert default["sac"]["ent_coef"] == "auto_1.0" and default["sac"]["target_entropy"] == -2
     assert default["sac"]["policy_kwargs"]["net_arch"] == [64, 64, 64]
+    assert spec(compose(["algo.log_sigma_bounds=[-20,2]"]))["sac"] == spec(compose([]))["sac"]  # SB3's own clamp
     for overrides, culprit in ((["algo=td3"], "algo=td3"), (["replay.n_step=3"], "replay.n_step"),
+                               (["algo.log_sigma_bounds=[-5,2]"], "algo.log_sigma_bounds"),
                                (["replay.prioritized=true"], "replay.prioritized"), (["utd_ratio=0.5"], "utd_ratio")):
         with pytest.raises(PeerError, match=re.escape(culprit)):
             spec(compose(overrides))

@@ -977,16 +977,40 @@ def test_torchrl_built_networks_plug_in():
 # --------------------------------------------------------------------------------------------
 
 
-def test_sac_actor_matmul_path_equals_its_distribution_path():
+@pytest.mark.parametrize("log_sigma_bounds", [None, (-1.0, 0.5)])
+def test_sac_actor_matmul_path_equals_its_distribution_path(log_sigma_bounds):
     torch.manual_seed(91)
     spec = box(asymmetric=True)
-    loss = with_updater(SACLoss(make_tanh_normal_actor(OBS, spec, WIDTH), make_qvalue(OBS, ACT, WIDTH)))
+    actor = make_tanh_normal_actor(OBS, spec, WIDTH, log_sigma_bounds=log_sigma_bounds)
+    with torch.no_grad():  # log σ spread over [-3, 3], across both bounds
+        actor.module[0].module[0][-1].bias[ACT:] = torch.linspace(-3, 3, ACT)
+    loss = with_updater(SACLoss(actor, make_qvalue(OBS, ACT, WIDTH)))
     td = make_batch(64, spec=spec).select("observation")
     with torch.no_grad(), loss.actor_network_params.to_module(loss.actor_network):
         module_out = loss.actor_network.module[0](td.clone())
     loc, scale = loss._head(loss.actor_network_params, td["observation"])
     torch.testing.assert_close(loc, module_out["loc"], rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(scale, module_out["scale"], rtol=1e-6, atol=1e-6)
+    if log_sigma_bounds is not None:
+        assert scale.min() >= math.exp(-1.0) - 1e-6 and scale.max() <= math.exp(0.5) + 1e-6
+        assert (scale == math.exp(-1.0)).any() and (scale == math.exp(0.5)).any()
+
+
+def test_log_sigma_bounds_clamp_the_spread_that_softplus_leaves_unbounded():
+    """TorchRL's biased softplus has a floor of 0.01 and no ceiling; the SAC paper's code clamps
+    log σ to [−20, 2]. Inside the bounds σ = exp(log σ) and the gradient flows; outside, the
+    bound holds and no gradient pushes σ further."""
+    log_sigma = torch.tensor([-50.0, -1.0, 1.0, 50.0])
+    raw = torch.cat([torch.zeros(4), log_sigma]).requires_grad_()  # μ, then log σ
+    _, softplus_scale = make_tanh_normal_actor(OBS, box(4), WIDTH).module[0].module[1](raw)
+    assert softplus_scale[-1].item() > 40 and softplus_scale[0].item() == pytest.approx(0.01)
+    actor = make_tanh_normal_actor(OBS, box(4), WIDTH, log_sigma_bounds=(-20.0, 2.0))
+    _, scale = actor.module[0].module[1](raw)
+    torch.testing.assert_close(scale, log_sigma.clamp(-20, 2).exp(), rtol=1e-6, atol=0)
+    scale.sum().backward()
+    assert raw.grad[4:].tolist() == [0.0, pytest.approx(math.exp(-1)), pytest.approx(math.exp(1)), 0.0]
+    # no parameters of its own: a checkpoint of either actor loads into the other
+    actor.load_state_dict(make_tanh_normal_actor(OBS, box(4), WIDTH).state_dict(), strict=True)
 
 
 def test_losses_follow_their_parameters_to_a_new_dtype():

@@ -99,6 +99,26 @@ def test_load_policy_acts_as_the_learners_actor_bit_for_bit(runs):
         policy(np.zeros(4))
 
 
+def test_a_run_with_log_sigma_bounds_trains_and_its_policy_leaves_with_them(tmp_path):
+    """The bounds reach the workers' and the learner's actor, the saved config, ``load_policy`` and
+    an export: the run's actor is rebuilt from its folder with the clamp, and acts as the learner's."""
+    from losses.networks import ClampedLogSigma
+
+    summary = train({**dict(o.split("=", 1) for o in FAST), "run_dir": str(tmp_path / "run"), "total_frames": 1000,
+                     "collector": {"workers": 1}, "eval_every": 100000, "algo": {"log_sigma_bounds": [-5, 1]}})
+    assert summary["exit_code"] == 0 and summary["updates"] > 300, summary
+    run_dir = Path(summary["run_dir"])
+    actor = _learners_actor(run_dir)
+    scale = actor.module[0].module[-1]
+    assert isinstance(scale, ClampedLogSigma) and (scale.low, scale.high) == (-5.0, 1.0)
+    obs = _held_out("Pendulum-v1")
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        expected = actor(TensorDict(observation=torch.from_numpy(obs), batch_size=[len(obs)])).get("action")
+    assert torch.equal(torch.from_numpy(load_policy(run_dir)(obs)), expected)
+    meta = export_policy(run_dir, "pt2", tmp_path / "p.pt2")
+    assert meta["check"]["max_abs_diff"] <= 1e-5
+
+
 def test_load_policy_works_in_a_fresh_interpreter_elsewhere(runs, tmp_path):
     """Only the installed package, from another directory, numpy in and numpy out."""
     obs = _held_out("Pendulum-v1", 20)

@@ -5,8 +5,10 @@ state value V(s) (v1)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+import math
+from typing import List, Optional
 
+from collectors.errors import ConfigError
 from pipeline.algos.base import AlgoConfig, Algorithm, register
 from pipeline.fields import doc
 
@@ -17,8 +19,19 @@ class SACConfig(AlgoConfig):
     alpha_init: float = doc("initial temperature α", 1.0)
     fixed_alpha: bool = doc("keep α fixed instead of learning it", False)
     target_entropy: Optional[float] = doc("target entropy H₀; null means −dim(A)", None)
+    log_sigma_bounds: Optional[List[float]] = doc(
+        "[low, high] that clamp the policy's log σ (the SAC paper's code: [-20, 2]); "
+        "null maps it by TorchRL's biased softplus, σ > 0.01 with no upper bound", None)
 
     POSITIVE = AlgoConfig.POSITIVE + ("num_qvalue_nets", "alpha_init")
+
+    def validate(self) -> None:
+        super().validate()
+        bounds = self.log_sigma_bounds
+        if bounds is not None and not (
+            len(bounds) == 2 and all(math.isfinite(b) for b in bounds) and bounds[0] < bounds[1]
+        ):
+            raise ConfigError(f"algo.log_sigma_bounds: must be [low, high], finite, low < high; got {list(bounds)}")
 
 
 class SAC(Algorithm):
@@ -32,7 +45,7 @@ class SAC(Algorithm):
     def actor(self, a: SACConfig, info):
         from losses import make_tanh_normal_actor
 
-        return make_tanh_normal_actor(info.obs_dim, info.action_spec, a.width, a.depth)
+        return make_tanh_normal_actor(info.obs_dim, info.action_spec, a.width, a.depth, a.log_sigma_bounds)
 
     def loss_kwargs(self, a: SACConfig) -> dict:
         return {

@@ -21,6 +21,8 @@ from pathlib import Path
 
 #: the file a peer run reads its settings from
 SPEC = "peer.json"
+#: the bounds SB3's SAC actor clamps log σ to, whatever offpolicy's actor does
+SB3_LOG_SIGMA_BOUNDS = (-20.0, 2.0)
 
 
 class PeerError(Exception):
@@ -41,7 +43,9 @@ def spec(cfg) -> dict:
     if a.name not in algos():  # SAC v2; v1's value network has no counterpart there
         raise PeerError(f"--peer sb3 runs SAC only (got algo={a.name})")
     unmatched = {"replay.n_step": cfg.replay.n_step != 1, "replay.prioritized": cfg.replay.prioritized,
-                 "loss": bool(cfg.loss), "algo.loss_function": a.loss_function != "l2"}
+                 "loss": bool(cfg.loss), "algo.loss_function": a.loss_function != "l2",
+                 # SB3's actor always clamps log σ to [-20, 2]
+                 "algo.log_sigma_bounds": a.log_sigma_bounds not in (None, list(SB3_LOG_SIGMA_BOUNDS))}
     for key, differs in unmatched.items():
         if differs:
             raise PeerError(f"--peer sb3: {key} has no counterpart in SB3's SAC")
