@@ -45,13 +45,16 @@ def compile_updates(warm: bool) -> int:
 
 def compile_key(cfg) -> str:
     """What makes two runs' compiled updates the same graph: the torch version, the algorithm
-    and loss, the env and its arguments (its shapes), the networks and the batch."""
+    and loss, the env and its arguments (its shapes), the networks (the actor's σ mapping
+    included) and the batch."""
     import torch
 
     a = cfg.algo
     text = f"{torch.__version__} {a.name} {cfg.loss} {cfg.env} {a.width}x{a.depth} B{a.batch_size} {cfg.replay.prioritized}"
     if cfg.env_kwargs:  # left out without them: the keys of earlier runs stay as they were
         text += f" {sorted(dict(cfg.env_kwargs).items())}"
+    if getattr(a, "log_sigma_bounds", None) is not None:  # another actor head, so another graph
+        text += f" log_sigma{list(a.log_sigma_bounds)}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -46,6 +46,7 @@ def test_an_update_compiled_before_is_one_of_the_same_shapes(cache):
     assert key(compose(["device=cpu"])) == key(compose(["device=cpu", "seed=3", "total_frames=50000"]))
     assert key(compose(["device=cpu"])) != key(compose(["device=cpu", "env=HalfCheetah-v5"]))
     assert key(compose(["device=cpu"])) != key(compose(["device=cpu", "algo.width=64"]))
+    assert key(compose(["device=cpu"])) != key(compose(["device=cpu", "algo.log_sigma_bounds=[-20,2]"]))
     hopper = ["device=cpu", "env=Hopper-v5"]  # its observation is 12 values with the x position kept
     assert key(compose(hopper)) != key(compose([*hopper, "+env_kwargs.exclude_current_positions_from_observation=false"]))
 
