@@ -4,8 +4,8 @@ state value V(s) (v1)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from typing import List, Optional
 
 from collectors.errors import ConfigError
