@@ -100,8 +100,8 @@ def test_load_policy_acts_as_the_learners_actor_bit_for_bit(runs):
 
 
 def test_a_run_with_log_sigma_bounds_trains_and_its_policy_leaves_with_them(tmp_path):
-    """The bounds reach the workers' and the learner's actor, the saved config, ``load_policy`` and
-    an export: the run's actor is rebuilt from its folder with the clamp, and acts as the learner's."""
+    """The bounds reach the saved config, the checkpoint's actor and ``load_policy``'s module; the
+    deterministic policy (tanh of μ, no σ) acts as the learner's and exports."""
     from losses.networks import ClampedLogSigma
 
     summary = train({**dict(o.split("=", 1) for o in FAST), "run_dir": str(tmp_path / "run"), "total_frames": 1000,
@@ -114,7 +114,9 @@ def test_a_run_with_log_sigma_bounds_trains_and_its_policy_leaves_with_them(tmp_
     obs = _held_out("Pendulum-v1")
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         expected = actor(TensorDict(observation=torch.from_numpy(obs), batch_size=[len(obs)])).get("action")
-    assert torch.equal(torch.from_numpy(load_policy(run_dir)(obs)), expected)
+    policy = load_policy(run_dir)
+    assert isinstance(policy.module.module[0].module[-1], ClampedLogSigma)
+    assert torch.equal(torch.from_numpy(policy(obs)), expected)
     meta = export_policy(run_dir, "pt2", tmp_path / "p.pt2")
     assert meta["check"]["max_abs_diff"] <= 1e-5
 

@@ -44,7 +44,6 @@ def spec(cfg) -> dict:
         raise PeerError(f"--peer sb3 runs SAC only (got algo={a.name})")
     unmatched = {"replay.n_step": cfg.replay.n_step != 1, "replay.prioritized": cfg.replay.prioritized,
                  "loss": bool(cfg.loss), "algo.loss_function": a.loss_function != "l2",
-                 # SB3's actor always clamps log σ to [-20, 2]
                  "algo.log_sigma_bounds": a.log_sigma_bounds not in (None, list(SB3_LOG_SIGMA_BOUNDS))}
     for key, differs in unmatched.items():
         if differs:
