@@ -133,6 +133,21 @@ def test_the_table_reads_offpolicy_and_the_references_off_the_seed_mean_curves_a
     assert "target" not in table and "met" not in table  # figures and references; the reader judges
 
 
+def test_a_budget_shorter_than_a_references_warm_up_leaves_that_reference_out(tmp_path):
+    """``--frames 3000`` on the suite: Tianshou's curve starts after its 10k warm-up, so neither the
+    table nor the plot reads a value of it (the TD3 paper's starts at 0)."""
+    from pipeline.bench.learning import markdown_table, plot_curves
+
+    spec = {"references": "", "overrides": [], "report_at": [], "reference_curves": {"tianshou_sac": "Hopper",
+                                                                                    "td3_paper_td3": "Hopper"}}
+    results = [{"env": "Hopper-v5", "algo": "sac", "seed": 0, "frames": 3000, "final_return": 50.0, "wall_time_s": 60.0,
+                "env_frames_per_s": 50.0, "curve": [[1000, 20.0, 20.0], [3000, 50.0, 60.0]]}]
+    row = markdown_table(results, {"envs": {"Hopper-v5": spec}}).splitlines()[2]
+    assert "TD3 paper" in row and "Tianshou" not in row and "nan" not in row, row
+    plot_curves(results, tmp_path / "curves-Hopper-v5.png", spec)
+    assert (tmp_path / "curves-Hopper-v5.png").stat().st_size > 0
+
+
 def test_seeds_evaluated_at_different_frames_share_one_curve():
     from pipeline.bench.learning import seed_curves
 

@@ -218,10 +218,10 @@ def reference_curves() -> dict:
 
 def reference_at(name: str, curve: str, frames: int) -> float:
     """A reference's mean return over seeds at ``frames`` environment frames (its own measure),
-    interpolated between its evaluations."""
+    interpolated between its evaluations; NaN outside them (Tianshou's warm-up has no evaluation)."""
     ref = reference_curves()[name]
     points = np.array(ref["curves"][curve])
-    return float(np.interp(frames - ref["frames_offset"], points[:, 0], points[:, 1]))
+    return float(np.interp(frames - ref["frames_offset"], points[:, 0], points[:, 1], left=np.nan, right=np.nan))
 
 
 def _config(env: str, algo: str, seed: int, frames: int, run_dir: Path, overrides: list[str]) -> TrainConfig:
@@ -368,8 +368,9 @@ def markdown_table(results: list[dict], grid: dict) -> str:
 
 def _published(spec: dict, frames: int) -> str:
     """Each reference curve an env names, read at ``frames``."""
-    return "; ".join(f"{reference_curves()[name]['label']} {reference_at(name, curve, frames):.0f}"
-                     for name, curve in spec.get("reference_curves", {}).items()) or "–"
+    at = {reference_curves()[name]["label"]: reference_at(name, curve, frames)
+          for name, curve in spec.get("reference_curves", {}).items()}
+    return "; ".join(f"{label} {value:.0f}" for label, value in at.items() if not np.isnan(value)) or "–"
 
 
 def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
@@ -504,6 +505,8 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
     for (name, curve), shade in zip(spec.get("reference_curves", {}).items(), ("0.35", "0.6", "0.75")):
         ref = reference_curves()[name]
         points = np.array([p for p in ref["curves"][curve] if p[0] + ref["frames_offset"] <= frames])
+        if not len(points):  # the runs end before the reference's first evaluation
+            continue
         steps = points[:, 0] + ref["frames_offset"]
         ax.plot(steps, points[:, 1], color=shade, linewidth=1.2, label=ref["label"])
         ax.fill_between(steps, points[:, 1] - points[:, 2], points[:, 1] + points[:, 2], color=shade, alpha=0.15, linewidth=0)
