@@ -270,6 +270,37 @@ def test_compare_puts_grids_side_by_side(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "partial/results.json does not read" in err, err
 
 
+def test_compare_reach_gives_the_frames_and_minutes_each_grid_takes_to_a_return(tmp_path, capsys):
+    """``--reach``: per frame one grid gets there first, per minute the other; the curve of the mean
+    over seeds decides both, and a return never reached says so with the span it had."""
+    import json
+
+    from pipeline.bench.learning import main
+
+    seeds = {"fewer-frames": [[(5000, 1200, 120), (10000, 1500, 240), (15000, 1600, 360)],
+                              [(5000, 900, 120), (10000, 1300, 240), (15000, 1500, 360)]],
+             "fewer-minutes": [[(5000, 200, 30), (10000, 900, 60), (15000, 1300, 90)],
+                               [(5000, 300, 30), (10000, 1100, 60), (15000, 1500, 90)]]}
+    for name, curves in seeds.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps([
+            {"env": "Hopper-v5", "algo": "sac", "seed": s, "final_return": c[-1][1], "wall_time_s": c[-1][2], "curve": c}
+            for s, c in enumerate(curves)]))
+    grids = f"{tmp_path / 'fewer-frames'},{tmp_path / 'fewer-minutes'}"
+    out = tmp_path / "out"
+    assert main(["--grid", "mujoco-suite", "--envs", "Hopper-v5", "--out", str(out), "--compare", grids, "--reach", "1000,2000"]) == 0
+    lines = (out / "compare.md").read_text().splitlines()
+    assert lines[0].endswith("| minutes a run | to 1000 | to 2000 |") and lines[1] == "|---|" + "---|" * 9
+    assert lines[2].endswith("| 5k frames, 2.0 min | not in 15k frames, not in 6.0 min |"), lines[2]
+    assert lines[3].endswith("| 10k frames, 1.0 min | not in 15k frames, not in 1.5 min |"), lines[3]
+    capsys.readouterr()
+    for argv in (["--compare", grids, "--reach", "a lot"], ["--reach", "1000"]):
+        with pytest.raises(SystemExit) as exit_:
+            main(["--grid", "mujoco-suite", "--envs", "Hopper-v5", "--out", str(out), *argv])
+        err = capsys.readouterr().err.strip()
+        assert exit_.value.code == 2 and len(err.splitlines()) == 1 and "--reach" in err, err
+
+
 @pytest.mark.parametrize("text, culprit", [
     ("envs: [", "does not read"),
     ("seeds: [0]\n", "no envs: mapping"),

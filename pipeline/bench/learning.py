@@ -15,6 +15,7 @@ import argparse
 import functools
 import json
 import logging
+import math
 import statistics
 import sys
 from pathlib import Path
@@ -65,6 +66,9 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--report-only", action="store_true", help="tabulate and plot the runs already there")
     parser.add_argument("--compare", default="", help="comma-separated grid folders (the same envs and seeds, other "
                         "settings): their results side by side in OUT/compare.md and OUT/compare-<env>.png")
+    parser.add_argument("--reach", type=_returns_list, default=[],
+                        help="with --compare, returns R1,R2..: a column each, the frames and training minutes at which "
+                        "each grid's curve of the mean over seeds first reaches it")
     parser.add_argument("--peer", default="", choices=["", "sb3"],
                         help="train the grid's SAC runs with Stable-Baselines3 instead (pipeline/bench/sb3_peer.py: the "
                         "same env version, seeds, settings and evaluation); --compare lays its OUT beside offpolicy's")
@@ -89,8 +93,10 @@ def _main(argv: list[str]) -> int:
         return args.seeds if args.seeds is not None else grid["envs"][env].get("seeds", grid.get("seeds"))
 
     out = Path(args.out)
+    if args.reach and not args.compare:
+        parser.error("--reach goes with --compare")
     if args.compare:
-        return compare([Path(f) for f in args.compare.split(",")], envs, out)
+        return compare([Path(f) for f in args.compare.split(",")], envs, out, args.reach)
     if not args.report_only:  # every set-up composes before any trains: a bad one stops the grid at once
         for env in envs:
             for algo in algos:
@@ -158,6 +164,16 @@ def _finished(run_dir: Path, frames: int) -> bool:
 def _overrides(spec: dict, algo: str, extra: list[str]) -> list[str]:
     """An env's overrides from configs/learning.yaml, the algo's own there, then the command line's."""
     return [*spec["overrides"], *spec.get("algo_overrides", {}).get(algo, []), *extra]
+
+
+def _returns_list(text: str) -> list[float]:
+    try:
+        values = [float(value) for value in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"numbers, comma-separated; got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"finite numbers; got {text!r}")
+    return values
 
 
 def _seeds(text: str) -> list[int]:
@@ -392,9 +408,10 @@ def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
     return rows
 
 
-def compare(folders: list[Path], envs: list[str], out: Path) -> int:
+def compare(folders: list[Path], envs: list[str], out: Path, reach: list[float] = ()) -> int:
     """Grids of the same envs and seeds under other settings, side by side: one table row per
-    env, algo and grid, and per env one plot with a panel per algo and a line per grid."""
+    env, algo and grid (with the frames and minutes each takes to ``reach`` a return), and per env
+    one plot with a panel per algo and a line per grid."""
     grids = {}
     for folder in folders:
         try:
@@ -406,7 +423,7 @@ def compare(folders: list[Path], envs: list[str], out: Path) -> int:
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise GridError(f"--compare: {folder / 'results.json'} does not read ({err})") from None
     rows = ["| env | algo | grid | seeds | final return, mean ± std | per seed | mean over seeds at the last common "
-            "step | minutes a run |", "|---|---|---|---|---|---|---|---|"]
+            "step | minutes a run |" + "".join(f" to {target:g} |" for target in reach), "|" + "---|" * (8 + len(reach))]
     for env in envs:
         for algo in BENCHMARKED:
             for name, results in grids.items():
@@ -419,13 +436,28 @@ def compare(folders: list[Path], envs: list[str], out: Path) -> int:
                     minutes = f"{statistics.fmean(walls) / 60:.1f}" if walls else "–"
                     rows.append(f"| {env} | {algo} | {name} | {len(finals)} | {statistics.fmean(finals):.0f} ± {std:.0f} | "
                                 f"{', '.join(f'{f:.0f}' for f in finals)} | {per_seed[:, -1].mean():.0f} at {steps[-1]} "
-                                f"| {minutes} |")
+                                f"| {minutes} |" + "".join(f" {_reached(runs, target)} |" for target in reach))
         _plot_grids(env, {name: [r for r in results if r["env"] == env] for name, results in grids.items()},
                     out / f"compare-{env}.png")
     out.mkdir(parents=True, exist_ok=True)
     (out / "compare.md").write_text("\n".join(rows) + "\n")
     print("\n".join(rows))
     return 0
+
+
+def _reached(runs: list[dict], target: float) -> str:
+    """Where the curve of the mean over seeds first reaches ``target``: over frames, and over each
+    seed's own training minutes (the seeds' returns at the same minute, averaged): what a faster
+    trainer buys is the second."""
+    steps, per_frame = seed_curves([_returns(r) for r in runs])
+    at = np.nonzero(per_frame.mean(0) >= target)[0]
+    frames = f"{steps[at[0]] / 1e3:.0f}k frames" if len(at) else f"not in {steps[-1] / 1e3:.0f}k frames"
+    timed = [{p[2] / 60: p[1] for p in r["curve"] if len(p) == 3 and p[2] is not None} for r in runs]
+    if not all(timed):
+        return frames
+    minutes, per_minute = seed_curves(timed)
+    at = np.nonzero(per_minute.mean(0) >= target)[0]
+    return f"{frames}, {minutes[at[0]]:.1f} min" if len(at) else f"{frames}, not in {minutes[-1]:.1f} min"
 
 
 def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
