@@ -15,7 +15,6 @@ import argparse
 import functools
 import json
 import logging
-import math
 import statistics
 import sys
 from pathlib import Path
@@ -171,7 +170,7 @@ def _returns_list(text: str) -> list[float]:
         values = [float(value) for value in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"numbers, comma-separated; got {text!r}") from None
-    if not all(math.isfinite(v) for v in values):
+    if not np.isfinite(values).all():
         raise argparse.ArgumentTypeError(f"finite numbers; got {text!r}")
     return values
 
@@ -408,7 +407,7 @@ def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
     return rows
 
 
-def compare(folders: list[Path], envs: list[str], out: Path, reach: list[float] = ()) -> int:
+def compare(folders: list[Path], envs: list[str], out: Path, reach: tuple[float, ...] | list[float] = ()) -> int:
     """Grids of the same envs and seeds under other settings, side by side: one table row per
     env, algo and grid (with the frames and minutes each takes to ``reach`` a return), and per env
     one plot with a panel per algo and a line per grid."""
@@ -452,7 +451,7 @@ def _reached(runs: list[dict], target: float) -> str:
     steps, per_frame = seed_curves([_returns(r) for r in runs])
     at = np.nonzero(per_frame.mean(0) >= target)[0]
     frames = f"{steps[at[0]] / 1e3:.0f}k frames" if len(at) else f"not in {steps[-1] / 1e3:.0f}k frames"
-    timed = [{p[2] / 60: p[1] for p in r["curve"] if len(p) == 3 and p[2] is not None} for r in runs]
+    timed = [dict(_timed(r)) for r in runs]
     if not all(timed):
         return frames
     minutes, per_minute = seed_curves(timed)
@@ -474,7 +473,7 @@ def _plot_grids(env: str, grids: dict[str, list[dict]], path: Path) -> None:
                 (line,) = ax.plot(steps, per_seed.mean(0), label=f"{name} ({_seed_count(len(runs))})")
                 ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.15)
                 for i, r in enumerate(runs):  # each seed over its own wall-clock time
-                    timed = [(p[2] / 60, p[1]) for p in r["curve"] if len(p) == 3 and p[2] is not None]
+                    timed = _timed(r)
                     if timed:
                         ax_time.plot(*zip(*timed), color=line.get_color(), linewidth=0.9, alpha=0.8,
                                      label=f"{name}, each seed" if i == 0 else None)
@@ -526,6 +525,11 @@ def _returns(result: dict) -> dict[int, float]:
     return {p[0]: p[1] for p in result["curve"]}
 
 
+def _timed(result: dict) -> list[tuple[float, float]]:
+    """A run's (training minutes, return) at each evaluation that has its wall time."""
+    return [(p[2] / 60, p[1]) for p in result["curve"] if len(p) == 3 and p[2] is not None]
+
+
 def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
     """Mean evaluation return per algo over frames (the seeds' range shaded, the
     references' curves of the mean over seeds gray, their std shaded) and over training minutes."""
@@ -550,7 +554,7 @@ def plot_curves(results: list[dict], path: Path, spec: dict) -> None:
         (line,) = ax.plot(steps, per_seed.mean(0), label=f"{algo} ({_seed_count(len(runs))})")
         ax.fill_between(steps, per_seed.min(0), per_seed.max(0), color=line.get_color(), alpha=0.2)
         for i, r in enumerate(runs):  # each seed over its own training time
-            timed = [(p[2] / 60, p[1]) for p in r["curve"] if len(p) == 3 and p[2] is not None]
+            timed = _timed(r)
             if timed:
                 ax_time.plot(*zip(*timed), color=line.get_color(), linewidth=0.9, alpha=0.8,
                              label=f"{algo}, each seed" if i == 0 else None)
