@@ -59,6 +59,16 @@ class ForeachSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(*self._pairs, 1 - self.eps)
 
 
+def in_layout_of(param: torch.Tensor, grad: torch.Tensor | None) -> torch.Tensor | None:
+    """``grad`` with ``param``'s strides, as ``backward()`` would have stored it (autograd's
+    gradient layout contract, which ``autograd.grad`` does not apply). Fused Adam (torch 2.14,
+    CPU) reads a gradient's memory as if it were laid out like its parameter: TorchRL's vmapped
+    critics' transposed weight gradients went to the wrong elements, silently (tests/test_learner.py)."""
+    if grad is None or grad.stride() == param.stride():
+        return grad
+    return torch.empty_like(param).copy_(grad)
+
+
 def has_targets(loss: LossModule) -> bool:
     """Whether the loss keeps target parameters, the ``target_*_params`` TorchRL's updaters move."""
     return any(name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children())
@@ -202,7 +212,7 @@ class Learner:
             torch.compiler.cudagraph_mark_step_begin()
         out, grads = self._step(batch)
         for p, grad in zip(self.params, grads):
-            p.grad = grad  # None where the term is absent this step: Adam skips that parameter
+            p.grad = in_layout_of(p, grad)  # None where the term is absent this step: Adam skips it
         self.optimizer.step()
         actor_stepped = "loss_actor" in out.keys()
         self._actor_term_seen |= actor_stepped
