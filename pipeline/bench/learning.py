@@ -17,6 +17,7 @@ import json
 import logging
 import statistics
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -407,7 +408,7 @@ def _at_steps(results: list[dict], envs: list[tuple[str, dict]]) -> list[str]:
     return rows
 
 
-def compare(folders: list[Path], envs: list[str], out: Path, reach: tuple[float, ...] | list[float] = ()) -> int:
+def compare(folders: list[Path], envs: list[str], out: Path, reach: Sequence[float] = ()) -> int:
     """Grids of the same envs and seeds under other settings, side by side: one table row per
     env, algo and grid (with the frames and minutes each takes to ``reach`` a return), and per env
     one plot with a panel per algo and a line per grid."""
