@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import yaml
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from collectors.errors import ConfigError
@@ -293,17 +293,28 @@ def _with_preset(cfg, overrides: list[str]):
     given = {o.lstrip("+").partition("=")[0] for o in overrides}
     applied = {key: value for key, value in settings.items() if key not in given}
     try:
-        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}" for k, v in applied.items()]))
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}" for k, v in applied.items() if not _opens(k)]))
+        for key, value in applied.items():
+            if _opens(key):  # a constructor's keyword argument, which the schema cannot list
+                with open_dict(cfg[key.partition(".")[0]]):
+                    OmegaConf.update(cfg, key, value, merge=True)
     except OmegaConfBaseException as err:
         raise ConfigError(f"preset: {path}: {_omegaconf_message(err)}") from None
-    line = (f"preset for {cfg.env} ({path.relative_to(CONFIG_DIR.parent)}, from {source}): {dotlist(applied)} "
+    shown = path.relative_to(CONFIG_DIR.parent) if path.is_relative_to(CONFIG_DIR.parent) else path
+    line = (f"preset for {cfg.env} ({shown}, from {source}): {dotlist(applied)} "
             "(each can be set on the command line; preset=none leaves them)")
     return cfg, line
 
 
 def dotlist(settings: dict) -> str:
-    """``settings`` as the command line would give them."""
-    return " ".join(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items())
+    """``settings`` as the command line would give them: one word each."""
+    def word(v) -> str:
+        if isinstance(v, bool):
+            return str(v).lower()
+        if OmegaConf.is_list(v) or isinstance(v, list):
+            return "[" + ",".join(word(x) for x in v) + "]"
+        return str(v)
+    return " ".join(f"{k}={word(v)}" for k, v in settings.items())
 
 
 def presets() -> list[tuple[str, str, dict]]:
@@ -382,10 +393,14 @@ def _check_buffer_settings_kept(saved, cfg) -> None:
 OPEN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.type == "dict")
 
 
+def _opens(key: str) -> bool:
+    """Whether ``key`` names a key of an open field (``env_kwargs.NAME``)."""
+    return key.partition(".")[0] in OPEN_FIELDS and "." in key
+
+
 def _added(override: str) -> str:
     """``override``, as Hydra's add-or-set (``++``) where it sets a key of an open field."""
-    key = override.lstrip("+").partition("=")[0]
-    return f"++{override.lstrip('+')}" if key.partition(".")[0] in OPEN_FIELDS and "." in key else override
+    return f"++{override.lstrip('+')}" if _opens(override.lstrip("+").partition("=")[0]) else override
 
 
 def _plain(overrides: list[str]) -> list[str]:

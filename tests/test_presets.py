@@ -65,3 +65,20 @@ def test_a_bad_preset_value_or_file_is_one_line(tmp_path, monkeypatch):
 def test_help_lists_every_preset(capsys):
     assert main(["train", "--help"]) == 0
     assert "algo=sac env=Hopper-v5: algo.lr=0.001 algo.fixed_alpha=true" in capsys.readouterr().out
+
+
+def test_a_preset_may_set_the_envs_arguments_and_says_them_as_the_command_line_would(tmp_path, monkeypatch):
+    """An env's constructor arguments are no field of the schema (``env_kwargs`` is open); a
+    preset sets them as ``+env_kwargs.NAME=VALUE`` does, and its line is words a user can paste."""
+    monkeypatch.setattr("pipeline.config.PRESETS", tmp_path)
+    (tmp_path / "sac").mkdir()
+    preset_path("sac", "Ant-v5").write_text(
+        "source: here\nsettings:\n  env_kwargs.include_cfrc_ext_in_observation: false\n  algo.log_sigma_bounds: [-20, 2]\n")
+    cfg = compose(["env=Ant-v5"])
+    assert cfg.env_kwargs == {"include_cfrc_ext_in_observation": False} and list(cfg.algo.log_sigma_bounds) == [-20, 2]
+    words = cfg.preset_choice.partition("): ")[2].partition(" (each")[0].split()
+    assert words == ["env_kwargs.include_cfrc_ext_in_observation=false", "algo.log_sigma_bounds=[-20,2]"]
+    pasted = compose(["env=Ant-v5", "preset=none", *words])
+    assert (pasted.env_kwargs, pasted.algo) == (cfg.env_kwargs, cfg.algo)
+    given = compose(["env=Ant-v5", "+env_kwargs.include_cfrc_ext_in_observation=true"])
+    assert given.env_kwargs == {"include_cfrc_ext_in_observation": True} and "env_kwargs" not in given.preset_choice
