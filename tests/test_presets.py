@@ -23,7 +23,7 @@ def test_preset_none_and_other_algorithms_keep_the_algorithms_own_settings():
     assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.publish_every, cfg.preset_choice) == (3e-4, False, 100, "")
     assert compose(["env=Hopper-v5", "algo=td3"]).preset_choice == ""
     assert compose(["env=HalfCheetah-v5", "algo=td3"]).preset_choice == ""
-    assert compose(["env=Ant-v5"]).preset_choice == ""
+    assert compose(["env=Pendulum-v1"]).preset_choice == ""
 
 
 def test_halfcheetahs_preset_changes_the_settings_and_keeps_the_shape():
@@ -82,3 +82,13 @@ def test_a_preset_may_set_the_envs_arguments_and_says_them_as_the_command_line_w
     assert (pasted.env_kwargs, pasted.algo) == (cfg.env_kwargs, cfg.algo)
     given = compose(["env=Ant-v5", "+env_kwargs.include_cfrc_ext_in_observation=true"])
     assert given.env_kwargs == {"include_cfrc_ext_in_observation": True} and "env_kwargs" not in given.preset_choice
+
+
+def test_ants_preset_leaves_the_contact_forces_out_and_clamps_log_sigma_at_hoppers_settings():
+    cfg, hopper = compose(["env=Ant-v5"]), compose(["env=Hopper-v5"])
+    assert cfg.env_kwargs == {"include_cfrc_ext_in_observation": False}
+    assert list(cfg.algo.log_sigma_bounds) == [-20, 2] and hopper.algo.log_sigma_bounds is None
+    assert (cfg.algo.lr, cfg.algo.fixed_alpha, cfg.algo.alpha_init) == (1e-3, True, 0.2)
+    assert (cfg.collector, cfg.publish_every) == (hopper.collector, hopper.publish_every)
+    assert "preset for Ant-v5 (configs/presets/sac/Ant-v5.yaml" in cfg.preset_choice
+    assert compose(["env=Ant-v5", "preset=none"]).env_kwargs == {}
