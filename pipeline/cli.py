@@ -130,8 +130,12 @@ def _eval(args: list[str]) -> int:
         r = evaluate(Path(ns.run_dir), ns.episodes, ns.seed, ns.checkpoint, imports, ns.video, ns.video_episodes, ns.force)
     except (ConfigError, EnvError, RunError) as err:
         return _fail(str(err))
-    print(f"eval return over {len(r.returns)} episodes: {r.mean:.2f} ± {r.std:.2f} (std; standard error of the mean "
-          f"{r.stderr:.2f}), seed {r.seed}, checkpoint {r.checkpoint} at {r.frames} frames")
+    if len(r.returns) > 1:
+        spread = (f"over {len(r.returns)} episodes: {r.mean:.2f} ± {r.std:.2f} (std; standard error of the mean "
+                  f"{r.stderr:.2f})")
+    else:
+        spread = f"over 1 episode: {r.mean:.2f} (one episode has no spread; --episodes 10 gives one)"
+    print(f"eval return {spread}, seed {r.seed}, checkpoint {r.checkpoint} at {r.frames} frames")
     if r.run_eval_return is not None:
         print(f"the run's own evaluation of this checkpoint: {r.run_eval_return:.2f}")
     for path in r.videos:

@@ -236,7 +236,8 @@ def test_eval_command_prints_mean_and_std(tmp_path, capsys):
     saved = Path(summary["run_dir"]) / "config.yaml"
     saved.write_text(saved.read_text().replace("device: auto", "device: cuda"))
     assert main(["eval", summary["run_dir"], "--episodes", "1"]) == 0
-    assert "±" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "over 1 episode: " in out and "nan" not in out, out
 
 
 @pytest.mark.slow
