@@ -25,8 +25,8 @@ envs:
       - init_random_frames=10000
   Ant-v5:
     frames: 300000
-    references: "at 300k: Tianshou SAC 3,561 (Ant-v3); TD3 paper 1,953 (TD3, Ant-v1); Ant-v5 observes its contact forces (105 values; SAC's preset leaves them out: 27)"
-    reference_curves: {tianshou_sac: Ant, td3_paper_td3: Ant}  # configs/references.json
+    references: "at 300k: Tianshou SAC 3,561 (Ant-v3), 3,307 (Tianshou 2025, Ant-v4, stochastic evaluation); TD3 paper 1,953 (TD3, Ant-v1); Ant-v5 observes its contact forces (105 values; SAC's preset leaves them out: 27)"
+    reference_curves: {tianshou_sac: Ant, tianshou_sac_2025: Ant, td3_paper_td3: Ant}  # configs/references.json
     report_at: [100000, 300000]
     overrides:
       - init_random_frames=10000

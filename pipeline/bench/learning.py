@@ -378,7 +378,7 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         parts = [", ".join(spec["overrides"])] if spec["overrides"] else []
         parts += [f"{algo} only: {', '.join(o)}" for algo, o in spec.get("algo_overrides", {}).items()]
         changed += [f"- {env}: {'; '.join(parts)}"] if parts else []
-    overrides = ["", "Overrides of the defaults (configs/learning.yaml says why):", *changed] if changed else []
+    overrides = ["", "Overrides of the defaults (the grid file gives each one's reason):", *changed] if changed else []
     return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
 
 
