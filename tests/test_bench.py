@@ -192,7 +192,7 @@ def _exit_without_a_result(queue, code: int) -> None:
     os._exit(code)
 
 
-@pytest.mark.parametrize("code", [0, 3])
+@pytest.mark.parametrize("code", [0, pytest.param(3, marks=pytest.mark.slow)])  # an exit code 0 is the subtler case
 def test_a_measuring_process_that_dies_is_an_error_not_a_wait(code):
     import multiprocessing
 

@@ -773,7 +773,8 @@ def test_td3_actor_term_every_policy_delay_calls(delay, actor_calls):
     assert present == actor_calls
 
 
-@pytest.mark.parametrize("algo, delay", [("td3", 2), ("ddpg", 1)])
+# DDPG's single phase is TD3's without the delay: its case runs with -m slow.
+@pytest.mark.parametrize("algo, delay", [("td3", 2), pytest.param("ddpg", 1, marks=pytest.mark.slow)])
 def test_compiled_delayed_actor_compiles_once_per_phase(algo, delay):
     """A growing call count was a guard of the compiled loss: TD3 recompiled at every update
     until dynamo's limit of 8, then ran eager; the phase takes ``policy_delay`` values."""
@@ -1044,9 +1045,10 @@ def test_learner_target_updates_act_on_the_restored_weights():
 
 
 # SAC v1 compiles the largest graph (its value network too): 44 s on 2 cores.
-# DDPG's graph is TD3's without the twin critic and the delay (dynamo traces it in the default
-# run's test_compiled_delayed_actor_compiles_once_per_phase).
-@pytest.mark.parametrize("kind", ["sac", "td3", *(pytest.param(k, marks=pytest.mark.slow) for k in ("ddpg", "sac_v1"))])
+# TD3's graph is compiled in the default run by test_compiled_delayed_actor_compiles_once_per_phase and
+# test_compiling_ahead_touches_no_state_and_leaves_nothing_to_compile_at_the_updates; DDPG's is TD3's
+# without the twin critic and the delay.
+@pytest.mark.parametrize("kind", ["sac", *(pytest.param(k, marks=pytest.mark.slow) for k in ("td3", "ddpg", "sac_v1"))])
 def test_compiled_learner_takes_the_eager_steps(kind):
     """``compile=true`` trains the same: the loss and its gradients as one graph take the eager
     gradients, the compiled loss draws its noise from the eager generator, and it

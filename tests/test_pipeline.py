@@ -70,7 +70,7 @@ def test_bad_input_is_one_line_naming_the_field(override, field, capsys, tmp_pat
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir()), "no run folder is left"
 
 
-@pytest.mark.parametrize("env_id", ["NoSuchEnv-v0", "HalfCheetah-v3"])
+@pytest.mark.parametrize("env_id", ["NoSuchEnv-v0", pytest.param("HalfCheetah-v3", marks=pytest.mark.slow)])
 def test_bad_input_exit_code_from_the_shell(env_id, tmp_path):
     """From the shell, with no pytest capturing warnings: gymnasium warned that HalfCheetah-v3
     is out of date (two lines) before it failed to make it."""

@@ -558,6 +558,7 @@ def test_a_collected_weight_sync_scheme_sends_nothing_to_the_workers():
         ours_queue.get(timeout=0.5)
 
 
+@pytest.mark.slow
 def test_a_worker_never_runs_at_a_higher_priority_than_the_learner_it_inherits(tmp_path):
     """Under ``nice 5``, collector.nice=0 keeps the worker at 5: lowering it would need privileges
     (and the worker would die on EPERM as a normal user)."""

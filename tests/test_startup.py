@@ -39,7 +39,7 @@ def test_the_start_method_is_set_back_after_the_run():
     assert multiprocessing.get_start_method(allow_none=True) == before
 
 
-@pytest.mark.parametrize("method", ["forkserver", "spawn"])
+@pytest.mark.parametrize("method", ["forkserver", pytest.param("spawn", marks=pytest.mark.slow)])
 def test_workers_draw_their_own_uniform_warm_up_actions(tmp_path, method):
     """Workers forked from one server would share its random state: two workers would then
     send the same "random" actions. Either start method trains and draws its own."""
@@ -90,6 +90,7 @@ def test_sigint_during_the_first_compilation_ends_the_run_at_once_with_its_check
             os.killpg(proc.pid, signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_the_startup_bench_measures_a_restart_from_the_command():
     """``offpolicy bench --parts startup``: every figure measured, the worker it killed restarted."""
     from pipeline.bench.startup import bench_ready, bench_startup
