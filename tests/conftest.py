@@ -18,6 +18,8 @@ def no_leaked_shared_memory():
     (tqdm's lock) it maps."""
     before = shm_entries()
     yield
+    if not leaked_shm(before):
+        return  # a full collection costs about 0.3 s with torch loaded: only when something is left
     gc.collect()  # a semaphore of a collected object is unlinked by its finalizer
     deadline = time.monotonic() + 3
     while (leaked := leaked_shm(before)) and time.monotonic() < deadline:
