@@ -208,11 +208,14 @@ def share_mujoco_model(envs: list[gym.Env]) -> int:
     per env, and many of them stepped in turn miss the caches
     (``docs/results/component-costs-2026-12-13-to-15.md`` has the figures). Only a model equal
     byte for byte to the first is replaced, so envs built differently keep theirs; an env that changes its model
-    while it runs (domain randomization) needs ``collector.share_model=false``.
+    while it runs (domain randomization) needs ``collector.share_model=false``. MuJoCo's Python
+    bindings before 3.5 have no ``mj_copyData``: there each env keeps its own model.
     """
     first = envs[0].unwrapped
     if not isinstance(first, MujocoEnv):
         return 0
+    if not hasattr(mujoco, "mj_copyData"):
+        return 1
     model, reference = first.model, _model_bytes(first.model)
     shared = 1
     for env in envs[1:]:

@@ -94,6 +94,18 @@ def test_a_model_that_differs_from_the_first_keeps_its_own():
     assert envs[2].unwrapped.model is envs[0].unwrapped.model
 
 
+def test_mujoco_bindings_without_copy_data_leave_each_env_its_own_model(monkeypatch, tmp_path):
+    """MuJoCo 2.3 to 3.4, which gymnasium[mujoco] accepts, bind no mj_copyData: a worker's envs
+    then keep their own models and step, where sharing stopped the run with an AttributeError."""
+    monkeypatch.delattr(mujoco, "mj_copyData")
+    envs = [gym_make("HalfCheetah-v5") for _ in range(3)]
+    models = [env.unwrapped.model for env in envs]
+    assert share_mujoco_model(envs) == 1
+    assert [env.unwrapped.model for env in envs] == models
+    rollout = make_env("HalfCheetah-v5", 3, WorkerSpec(0, tmp_path)).rollout(5)
+    assert rollout["next", "observation"].shape == (3, 5, 17)
+
+
 def test_envs_without_a_mujoco_model_are_left_alone():
     envs = [gym_make("Pendulum-v1") for _ in range(2)]
     assert share_mujoco_model(envs) == 0
