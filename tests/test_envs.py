@@ -61,12 +61,18 @@ def test_an_info_reader_and_a_frame_skip_still_work():
     assert torch.allclose(rollout["next", "episode_reward"], rollout["next", "reward"].cumsum(0))
 
 
+shares_models = pytest.mark.skipif(
+    not hasattr(mujoco, "mj_copyData"), reason="MuJoCo before 3.5 binds no mj_copyData: each env keeps its own model"
+)
+
+
 def _trajectory(env: gym.Env, seed: int, actions: np.ndarray) -> np.ndarray:
     obs = [env.reset(seed=seed)[0]]
     obs += [env.step(action)[0] for action in actions]
     return np.stack(obs)
 
 
+@shares_models
 def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
     actions = np.random.default_rng(0).uniform(-1, 1, (3, 60, 6)).astype(np.float32)
     shared = [gym_make("HalfCheetah-v5") for _ in range(3)]
@@ -85,6 +91,7 @@ def test_envs_sharing_a_model_step_exactly_as_envs_with_their_own():
         np.testing.assert_array_equal(np.stack(trajectories[i]), alone)
 
 
+@shares_models
 def test_a_model_that_differs_from_the_first_keeps_its_own():
     envs = [gym_make("HalfCheetah-v5") for _ in range(3)]
     envs[1].unwrapped.model.body_mass[1] *= 2
@@ -97,7 +104,7 @@ def test_a_model_that_differs_from_the_first_keeps_its_own():
 def test_mujoco_bindings_without_copy_data_leave_each_env_its_own_model(monkeypatch, tmp_path):
     """MuJoCo 2.3 to 3.4, which gymnasium[mujoco] accepts, bind no mj_copyData: a worker's envs
     then keep their own models and step, where sharing stopped the run with an AttributeError."""
-    monkeypatch.delattr(mujoco, "mj_copyData")
+    monkeypatch.delattr(mujoco, "mj_copyData", raising=False)
     envs = [gym_make("HalfCheetah-v5") for _ in range(3)]
     models = [env.unwrapped.model for env in envs]
     assert share_mujoco_model(envs) == 1
@@ -111,6 +118,7 @@ def test_envs_without_a_mujoco_model_are_left_alone():
     assert share_mujoco_model(envs) == 0
 
 
+@shares_models
 def test_a_worker_shares_its_model_unless_told_not_to(tmp_path):
     def models(share: bool) -> int:
         env = make_env("HalfCheetah-v5", 3, WorkerSpec(0, tmp_path, share_model=share))
