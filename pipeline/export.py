@@ -11,7 +11,6 @@ kept only if the two agree within the tolerance.
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
 import importlib.util
 import json
 import logging
@@ -27,6 +26,7 @@ from losses import DeterministicPolicy
 from pipeline.algos import ALGORITHMS
 from pipeline.checkpoint import read_leaf
 from pipeline.policy import Policy, RunError, TrainedRun, load_run
+from pipeline.versions import STACK, package_versions
 
 FORMATS = {"onnx": ".onnx", "pt2": ".pt2"}
 #: The modules ONNX export and its check need (the ``export`` extra).
@@ -139,13 +139,7 @@ def _run_exported(format: str, path: Path, observations: torch.Tensor) -> torch.
 
 def _sidecar(run: TrainedRun, policy: Policy, format: str, out: Path, tmp: Path, diff: float, tolerance: float,
              samples: int, source: str) -> dict:
-    versions = {}
-    for package in ("offpolicy", "torch", "torchrl", "tensordict", "gymnasium", "mujoco",
-                    *(("onnx", "onnxscript", "onnxruntime") if format == "onnx" else ())):
-        try:
-            versions[package] = importlib.metadata.version(package)
-        except importlib.metadata.PackageNotFoundError:
-            versions[package] = None
+    versions = package_versions(*STACK, *(("onnx", "onnxscript", "onnxruntime") if format == "onnx" else ()))
     checkpoint = run.checkpoint.path
     return {
         "format": format,

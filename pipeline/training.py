@@ -51,6 +51,7 @@ from pipeline.run_folder import check_buffer_fits, check_only_run_files, claimed
 from pipeline.run_stats import Progress, SessionStats
 from pipeline.signals import StopSignals, Terminated
 from pipeline.threads import ThreadTuner
+from pipeline.versions import STACK, package_versions
 from pipeline.video import TENSORBOARD_SIZE, VideoError, check_renders, require_extra
 
 log = logging.getLogger("offpolicy")
@@ -458,6 +459,7 @@ class TrainingRun:
             "error": self.error,
             "run_dir": str(self.run_dir),
             "checkpoint": str(checkpoint),
+            "versions": package_versions(*STACK),  # this session's: a resume may run under others
         }
 
 

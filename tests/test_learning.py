@@ -3,6 +3,7 @@ command, and (slow) the Pendulum target with 2 workers."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import re
 import signal
@@ -87,6 +88,9 @@ def test_learning_benchmark_trains_the_grid_and_writes_table_and_plots(tmp_path,
     results = json.loads((out / "results.json").read_text())
     assert [(r["algo"], r["seed"]) for r in results] == [("td3", 0)]
     assert len(results[0]["curve"]) >= 2 and results[0]["curve"][-1][0] == 1000
+    installed = {p: importlib.metadata.version(p) for p in ("torch", "torchrl", "gymnasium", "mujoco")}
+    assert installed.items() <= results[0]["versions"].items(), "each row says what ran it"
+    assert f"torch {installed['torch']}" in table.splitlines()[-1] and f"mujoco {installed['mujoco']}" in table
     assert (out / "curves-Pendulum-v1.png").stat().st_size > 10_000
     # A second call trains nothing again: finished runs are reused.
     mtime = (out / "Pendulum-v1" / "td3-seed0" / "summary.json").stat().st_mtime
@@ -146,6 +150,23 @@ def test_a_budget_shorter_than_a_references_warm_up_leaves_that_reference_out(tm
     assert "TD3 paper" in row and "Tianshou" not in row and "nan" not in row, row
     plot_curves(results, tmp_path / "curves-Hopper-v5.png", spec)
     assert (tmp_path / "curves-Hopper-v5.png").stat().st_size > 0
+
+
+def test_runs_under_other_packages_are_named_in_the_table():
+    """Another MuJoCo steps the same env id differently: a table whose runs differ says which ran
+    under which; rows from before runs recorded their versions add no line."""
+    from pipeline.bench.learning import markdown_table
+
+    spec = {"references": "", "overrides": [], "report_at": []}
+    base = {"env": "Ant-v4", "algo": "sac", "frames": 3000, "final_return": 50.0, "wall_time_s": 60.0,
+            "env_frames_per_s": 50.0, "curve": [[3000, 50.0, 60.0]]}
+    results = [{**base, "seed": seed, "versions": {"torch": "2.14.1", "mujoco": mujoco, "onnx": None}}
+               for seed, mujoco in ((0, "2.3.7"), (1, "4.2.0"), (2, "4.2.0"))]
+    lines = markdown_table(results, {"envs": {"Ant-v4": spec}}).splitlines()
+    assert lines[-3:] == ["Versions, not the same in every run:", "- Ant-v4 sac seed 0: torch 2.14.1, mujoco 2.3.7",
+                          "- Ant-v4 sac seed 1, Ant-v4 sac seed 2: torch 2.14.1, mujoco 4.2.0"]
+    assert markdown_table(results[1:], {"envs": {"Ant-v4": spec}}).splitlines()[-1] == "Versions: torch 2.14.1, mujoco 4.2.0"
+    assert "Versions" not in markdown_table([base | {"seed": 0}], {"envs": {"Ant-v4": spec}})
 
 
 def test_seeds_evaluated_at_different_frames_share_one_curve():

@@ -32,6 +32,7 @@ from pipeline.arguments import Parser
 from pipeline.bench import sb3_peer
 from pipeline.config import CONFIG_DIR, ConfigError, TrainConfig, compose, saved_imports
 from pipeline.signals import StopSignals
+from pipeline.versions import versions_line
 
 log = logging.getLogger("offpolicy")
 INTERRUPTED = frozenset(StopSignals.CODES.values())  # Ctrl-C, SIGTERM, SIGHUP
@@ -312,6 +313,7 @@ def _result(run_dir: Path, env: str, algo: str, seed: int) -> dict:
         "env": env, "algo": algo, "seed": seed, "frames": summary["frames"],
         "final_return": summary["eval_return_mean"], "wall_time_s": summary["wall_time_s"],
         "env_frames_per_s": summary["env_frames_per_s"], "resumes": summary.get("resumes", 0), "curve": curve,
+        "versions": summary.get("versions"),
     }
 
 
@@ -379,7 +381,18 @@ def markdown_table(results: list[dict], grid: dict) -> str:
         parts += [f"{algo} only: {', '.join(o)}" for algo, o in spec.get("algo_overrides", {}).items()]
         changed += [f"- {env}: {'; '.join(parts)}"] if parts else []
     overrides = ["", "Overrides of the defaults (the grid file gives each one's reason):", *changed] if changed else []
-    return "\n".join(rows + ["", "References:", *refs, *overrides]) + "\n"
+    return "\n".join(rows + ["", "References:", *refs, *overrides, *_versions_lines(results)]) + "\n"
+
+
+def _versions_lines(results: list[dict]) -> list[str]:
+    """The packages behind the runs: one line where every run had the same, else a line per set."""
+    runs_of = {}
+    for r in results:
+        if isinstance(r.get("versions"), dict):
+            runs_of.setdefault(versions_line(r["versions"]), []).append(f"{r['env']} {r['algo']} seed {r['seed']}")
+    if len(runs_of) == 1:
+        return ["", f"Versions: {next(iter(runs_of))}"]
+    return ["", "Versions, not the same in every run:", *(f"- {', '.join(runs)}: {line}" for line, runs in runs_of.items())] if runs_of else []
 
 
 def _published(spec: dict, frames: int) -> str:

@@ -36,6 +36,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from pipeline.bench.measure import Report
+from pipeline.versions import package_versions, versions_line
 
 #: Random frames before the first update, for every peer.
 LEARNING_STARTS = 1000
@@ -106,7 +107,7 @@ def torchrl_sota(folder: str | None, env_id: str, frames: int) -> dict:
         return {"skipped": f"sac.py's {u2}-frame run took no longer than its {u1}-frame run ({t2:.1f} s, {t1:.1f} s): "
                            "the machine's speed changed between them"}
     return {"updates_per_s": (u2 - u1) / (t2 - t1), "runs": {str(u): t for u, t in runs.items()},
-            "versions": _versions("torchrl", "torch")}
+            "versions": package_versions("torchrl", "torch")}
 
 
 def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict:
@@ -127,19 +128,7 @@ def offpolicy(env_id: str, frames: int, overrides: tuple[str, ...] = ()) -> dict
     keys = ("updates_per_s_learning", "learner_threads_used", "policy_lag_mean")
     return {"updates_per_s": summary["updates_per_s_steady"], **{k: summary[k] for k in keys},
             "workers": saved.collector.workers, "envs_per_worker": saved.collector.envs_per_worker, "compile": saved.compile,
-            "versions": _versions("offpolicy", "torch", "torchrl")}
-
-
-def _versions(*packages: str) -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    found = {}
-    for package in packages:
-        try:
-            found[package] = version(package)
-        except PackageNotFoundError:
-            found[package] = None
-    return found
+            "versions": package_versions("offpolicy", "torch", "torchrl")}
 
 
 def _last_line(text: str) -> str:
@@ -204,7 +193,7 @@ def markdown(report: dict) -> str:
         if r.get("rounds_offpolicy_over_it"):
             ratio += " (" + ", ".join(f"{x:.2f}" for x in r["rounds_offpolicy_over_it"]) + ")"
         rows.append(f"| {name} | {_rate(r)} | {ratio} |")
-    versions = [f"{name}: " + ", ".join(f"{p} {v}" for p, v in report[key]["versions"].items())
+    versions = [f"{name}: " + versions_line(report[key]["versions"])
                 for key, name in (("offpolicy", "offpolicy"), *NAMES.items()) if report[key].get("versions")]
     return "\n".join(rows + (["", "Versions: " + "; ".join(versions)] if versions else []))
 

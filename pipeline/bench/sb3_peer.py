@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from pipeline.versions import package_versions
+
 #: the file a peer run reads its settings from
 SPEC = "peer.json"
 #: the bounds SB3's SAC actor clamps log σ to, whatever offpolicy's actor does
@@ -148,15 +150,9 @@ def _main(run_dir: Path, parent: int) -> int:
     wall = time.perf_counter() - start
     summary = {"exit_code": 0, "frames": frames, "updates": int(model._n_updates), "eval_return_mean": curve[-1][1],
                "wall_time_s": wall, "env_frames_per_s": frames / wall, "library": "stable-baselines3",
-               "versions": _versions()}
+               "versions": package_versions("stable-baselines3", "torch", "gymnasium", "mujoco")}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return 0
-
-
-def _versions() -> dict:
-    import importlib.metadata
-
-    return {p: importlib.metadata.version(p) for p in ("stable-baselines3", "torch", "gymnasium", "mujoco")}
 
 
 if __name__ == "__main__":
