@@ -1,6 +1,7 @@
 """The versions of the packages behind a result: a run's summary, a learning table and an exported
 policy say which torch, TorchRL, gymnasium and MuJoCo made them. The same env id is not the same
-env under another MuJoCo: Ant-v4's episodes under MuJoCo 2.3.7 and 4.2 part at the first contact."""
+env under another MuJoCo: Ant's episodes under 2.3.7 and 4.2 part at the first contact
+(docs/results/mujoco-versions-2026-12-25.md)."""
 
 from __future__ import annotations
 
