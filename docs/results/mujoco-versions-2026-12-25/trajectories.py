@@ -1,10 +1,11 @@
 """The same env under two MuJoCo versions: same seeds, same uniform random actions, step by step.
 
     python trajectories.py record OUT.npz      # under the mujoco this interpreter imports
-    python trajectories.py compare A.npz B.npz # where the episodes part, and by how much
+    python trajectories.py compare A.npz B.npz # where the episodes part, and by how much; and
+                                               # A's Ant-v4 as shipped against B's with margins changed
 
 Each env runs 30 episodes (reset seed and action generator seed = the episode's index), up to
-200 steps; Ant-v4 once more with every geom's contact margin set to 0.
+200 steps; Ant-v4 twice more, with every geom's contact margin halved (0.005) and set to 0.
 """
 
 import sys
@@ -20,10 +21,10 @@ def record(path: str) -> None:
     import mujoco
 
     out = {"mujoco": np.array(mujoco.__version__)}
-    for name, margin0 in [(env, False) for env in ENVS] + [("Ant-v4", True)]:
+    for name, scale in [(env, 1.0) for env in ENVS] + [("Ant-v4", 0.5), ("Ant-v4", 0.0)]:
         env = gym.make(name, **ENVS[name])
-        if margin0:
-            env.unwrapped.model.geom_margin[:] = 0
+        env.unwrapped.model.geom_margin[:] *= scale
+        key = name + ("" if scale == 1.0 else f" margins × {scale:g}")
         n = env.action_space.shape[0]
         obs = np.full((EPISODES, STEPS, env.observation_space.shape[0]), np.nan)
         contacts = np.zeros((EPISODES, STEPS), int)
@@ -35,8 +36,7 @@ def record(path: str) -> None:
                 contacts[episode, t] = env.unwrapped.data.ncon
                 if terminated or truncated:
                     break
-        out[name + (" margin 0" if margin0 else "")] = obs
-        out[name + (" margin 0" if margin0 else "") + " contacts"] = contacts
+        out[key], out[key + " contacts"] = obs, contacts
     np.savez(path, **out)
 
 
@@ -45,9 +45,12 @@ def compare(a_path: str, b_path: str) -> None:
     print(f"| env | MuJoCo {a['mujoco']} against {b['mujoco']}: episodes apart by > {TOLERANCE:g} | first step apart "
           "(median) | first contact, the first version (median) | by (median) | 10 steps later | mean length, each |\n"
           "|---|---|---|---|---|---|---|")
-    for name in (k for k in a.files if k != "mujoco" and not k.endswith(" contacts")):
-        gap = np.abs(a[name] - b[name]).max(-1)
-        ended_apart = np.isnan(a[name][..., 0]) != np.isnan(b[name][..., 0])
+    names = [k for k in a.files if k != "mujoco" and not k.endswith(" contacts")]
+    pairs = [(k, k, k) for k in names] + [(k.split(" margins")[0], k, f"Ant-v4 as shipped against {k}")
+                                          for k in names if " margins" in k]
+    for a_name, b_name, label in pairs:
+        gap = np.abs(a[a_name] - b[b_name]).max(-1)
+        ended_apart = np.isnan(a[a_name][..., 0]) != np.isnan(b[b_name][..., 0])
         firsts, sizes, later = [], [], []
         for episode in range(EPISODES):
             apart = np.flatnonzero((gap[episode] > TOLERANCE) | ended_apart[episode])
@@ -56,11 +59,11 @@ def compare(a_path: str, b_path: str) -> None:
                 firsts.append(t + 1)
                 sizes.append(gap[episode, t])
                 later += [gap[episode, t + 10]] if t + 10 < STEPS and np.isfinite(gap[episode, t + 10]) else []
-        lengths = [(~np.isnan(x[name][..., 0])).sum(1).mean() for x in (a, b)]
-        touched = a[name + " contacts"] > 0
+        lengths = [(~np.isnan(x[k][..., 0])).sum(1).mean() for x, k in ((a, a_name), (b, b_name))]
+        touched = a[a_name + " contacts"] > 0
         contact = [np.flatnonzero(row)[0] + 1 for row in touched if row.any()]
         cells = [f"{np.median(v):.3g}" if len(v) else "–" for v in (firsts, contact, sizes, later)]
-        print(f"| {name} | {len(firsts)} of {EPISODES} | {' | '.join(cells)} | {lengths[0]:.1f}, {lengths[1]:.1f} |")
+        print(f"| {label} | {len(firsts)} of {EPISODES} | {' | '.join(cells)} | {lengths[0]:.1f}, {lengths[1]:.1f} |")
 
 
 if __name__ == "__main__":
