@@ -390,9 +390,11 @@ def _versions_lines(results: list[dict]) -> list[str]:
     for r in results:
         if isinstance(r.get("versions"), dict):
             runs_of.setdefault(versions_line(r["versions"]), []).append(f"{r['env']} {r['algo']} seed {r['seed']}")
+    if not runs_of:
+        return []
     if len(runs_of) == 1:
         return ["", f"Versions: {next(iter(runs_of))}"]
-    return ["", "Versions, not the same in every run:", *(f"- {', '.join(runs)}: {line}" for line, runs in runs_of.items())] if runs_of else []
+    return ["", "Versions, not the same in every run:", *(f"- {', '.join(runs)}: {line}" for line, runs in runs_of.items())]
 
 
 def _published(spec: dict, frames: int) -> str:
