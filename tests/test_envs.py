@@ -108,7 +108,7 @@ def test_mujoco_bindings_without_copy_data_leave_each_env_its_own_model(monkeypa
     envs = [gym_make("HalfCheetah-v5") for _ in range(3)]
     models = [env.unwrapped.model for env in envs]
     assert share_mujoco_model(envs) == 1
-    assert [env.unwrapped.model for env in envs] == models
+    assert all(env.unwrapped.model is model for env, model in zip(envs, models)), "each keeps the model it was built with"
     rollout = make_env("HalfCheetah-v5", 3, WorkerSpec(0, tmp_path)).rollout(5)
     assert rollout["next", "observation"].shape == (3, 5, 17)
 
