@@ -4,7 +4,7 @@
 #   without the clamp on log σ                               1,433 ± 263
 #   Hopper-v5's preset with the contact forces observed      1,431 (seed 0)
 #   the paper's settings, 1 worker × 16 envs, 2 seeds        1,811 ± 301
-#   these settings, every contact margin halved (MuJoCo 2's)  2,093 ± 206
+#   these settings, every contact margin halved              2,093 ± 206
 #     (docs/results/ant-v5-margins-halved-300k-2026-12-25.md)
 # Ant-v5 observes 78 contact-force values that Ant-v3 under MuJoCo 2, which the references ran,
 # read as zeros; SAC's log σ is clamped to [-20, 2] as the SAC paper's code and Tianshou clamp it.
